@@ -1,0 +1,1 @@
+"""Pure-torch model library (no Lightning, no gymnasium)."""
