@@ -1,0 +1,310 @@
+"""RetNet with parallel observation prediction (POP), SPEC 3 / 3a.
+
+Notation: a sequence is made of blocks of ``K`` tokens (one observation and the
+action that followed it); the first ``K_obs`` tokens of a block are the
+observation. Every head ``h`` of a layer has a decay ``eta_h`` and a recurrent
+state ``S`` (``d_head x d_head``).
+
+Three equivalent forms are implemented:
+
+* :func:`retention_recurrent` - one token at a time, ``S_n = eta S_(n-1) + k_n^T v_n``,
+  ``o_n = q_n S_n``. The reference the others are tested against.
+* :func:`retention_chunkwise` - chunks of ``L`` tokens (any ``L``, not only
+  multiples of ``K``): in-chunk masked retention plus the cross-chunk term from the
+  state carried in; all chunk states come from one lower-triangular matrix
+  product over chunks, with no Python loop.
+* :func:`block_states` - the state at the end of every block, needed by POP, from
+  the same algebra at block granularity.
+
+POP runs ``K_obs`` learned prediction tokens on every block state ``S_t`` in one
+batched call per layer: they see ``S_t`` and each other (causally), sit at the
+rotary positions that the real next-observation tokens occupy, and never update
+the state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass
+class RetNetConfig:
+    d_model: int = 256
+    num_layers: int = 10
+    num_heads: int = 4
+    ffn_mult: int = 4
+    dropout: float = 0.1
+    # Retention memory of the fastest and slowest head, in blocks (SPEC 3).
+    decay_blocks: tuple[float, float] = (4.0, 16.0)
+    # Training-time chunk length in blocks; the result does not depend on it.
+    chunk_blocks: int = 5
+
+
+def retention_decays(tokens_per_block: int, decay_blocks: tuple[float, float], num_heads: int) -> torch.Tensor:
+    """``eta_h = 1 - 2^(-linspace(log2(K eta_min), log2(K eta_max), H))`` (float64)."""
+    lo, hi = decay_blocks
+    if lo <= 0 or hi < lo:
+        raise ValueError(f"decay range in blocks must satisfy 0 < min <= max, got {decay_blocks}")
+    exps = torch.linspace(math.log2(tokens_per_block * lo), math.log2(tokens_per_block * hi), num_heads, dtype=torch.float64)
+    return 1.0 - torch.pow(2.0, -exps)
+
+
+# ----------------------------------------------------------------------------- rotary
+
+
+class ThetaShift(nn.Module):
+    """RetNet's rotary "theta shift" (xPos without the scale), on absolute token indices."""
+
+    def __init__(self, head_dim: int, base: float = 10000.0):
+        super().__init__()
+        if head_dim % 2:
+            raise ValueError(f"head dimension must be even for rotary positions, got {head_dim}")
+        angle = 1.0 / base ** torch.linspace(0, 1, head_dim // 2, dtype=torch.float64)
+        self.register_buffer("angle", angle.repeat_interleave(2), persistent=False)
+
+    def forward(self, x: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        """Rotate ``x`` (..., N, d) at integer ``positions`` (N,) or broadcastable (..., N)."""
+        phase = positions.to(torch.float64).unsqueeze(-1) * self.angle
+        cos, sin = phase.cos().to(x.dtype), phase.sin().to(x.dtype)
+        pairs = x.unflatten(-1, (-1, 2))
+        rotated = torch.stack((-pairs[..., 1], pairs[..., 0]), -1).flatten(-2)
+        return x * cos + rotated * sin
+
+
+# ------------------------------------------------------------------ retention algebra
+
+
+def _powers(log_eta: torch.Tensor, exponents: torch.Tensor) -> torch.Tensor:
+    """``eta_h ** e`` for every head: (H, *exponents.shape); exponents >= 0 or masked."""
+    return torch.exp(log_eta.view(-1, *([1] * exponents.dim())) * exponents)
+
+
+def causal_decay_matrix(log_eta: torch.Tensor, length: int) -> torch.Tensor:
+    """``D[h, i, j] = eta_h^(i - j)`` for ``j <= i``, else 0: (H, L, L)."""
+    idx = torch.arange(length, device=log_eta.device)
+    diff = (idx[:, None] - idx[None, :]).to(log_eta.dtype)
+    d = _powers(log_eta, diff.clamp_min(0))
+    return d * (diff >= 0)
+
+
+def retention_recurrent(q, k, v, log_eta, state=None):
+    """Token-by-token retention. q, k, v: (B, H, N, d); returns (out, final state)."""
+    b, h, n, dk = q.shape
+    s = q.new_zeros(b, h, dk, v.shape[-1]) if state is None else state
+    eta = log_eta.exp().to(q.dtype).view(1, h, 1, 1)
+    outs = []
+    for i in range(n):
+        s = eta * s + k[:, :, i, :, None] * v[:, :, i, None, :]
+        outs.append(torch.einsum("bhd,bhde->bhe", q[:, :, i], s))
+    return torch.stack(outs, 2), s
+
+
+def _segment_states(k, v, log_eta, length: int, state=None):
+    """States at the end of every length-``L`` segment of a sequence whose length is a
+    multiple of L, plus the initial one: (B, H, n_seg + 1, dk, dv).
+
+    ``U_c = sum_j eta^(L - 1 - j) k_j^T v_j`` per segment and
+    ``S_c = sum_(c' <= c) eta^(L (c - c')) U_c' + eta^(L c) S_0``, as one einsum.
+    """
+    b, h, n, dk = k.shape
+    n_seg = n // length
+    pos = torch.arange(length, device=k.device, dtype=log_eta.dtype)
+    zeta = _powers(log_eta, length - 1 - pos).to(k.dtype)  # (H, L)
+    ks = (k * zeta.repeat(1, n_seg)[None, :, :, None]).unflatten(2, (n_seg, length))
+    u = torch.einsum("bhcld,bhcle->bhcde", ks, v.unflatten(2, (n_seg, length)))
+    seg = torch.arange(1, n_seg + 1, device=k.device, dtype=log_eta.dtype)
+    diff = seg[:, None] - seg[None, :]
+    mix = (_powers(log_eta, length * diff.clamp_min(0)) * (diff >= 0)).to(k.dtype)  # (H, C, C)
+    states = torch.einsum("hcs,bhsde->bhcde", mix, u)
+    if state is not None:
+        states = states + _powers(log_eta, length * seg).to(k.dtype)[None, :, :, None, None] * state[:, :, None]
+        first = state[:, :, None]
+    else:
+        first = torch.zeros_like(states[:, :, :1])
+    return torch.cat([first, states], 2)
+
+
+def block_states(k, v, log_eta, tokens_per_block: int, state=None):
+    """State after every block (index 0 = the state carried in): (B, H, T + 1, dk, dv)."""
+    if k.shape[2] % tokens_per_block:
+        raise ValueError(f"sequence of {k.shape[2]} tokens is not a whole number of {tokens_per_block}-token blocks")
+    return _segment_states(k, v, log_eta, tokens_per_block, state)
+
+
+def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None):
+    """Chunkwise retention, any chunk length. Returns (out (B, H, N, dv), final state)."""
+    b, h, n, dk = q.shape
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    if pad:
+        q, k, v = (F.pad(t, (0, 0, 0, pad)) for t in (q, k, v))
+    starts = _segment_states(k, v, log_eta, chunk, state)  # (B, H, nC + 1, dk, dv); zero-padded k, v add nothing
+    qc, kc, vc = (t.unflatten(2, (n_chunks, chunk)) for t in (q, k, v))
+    decay = causal_decay_matrix(log_eta, chunk).to(q.dtype)  # (H, L, L)
+    intra = (qc @ kc.transpose(-1, -2)) * decay[None, :, None]
+    out = intra @ vc
+    xi = _powers(log_eta, torch.arange(1, chunk + 1, device=q.device, dtype=log_eta.dtype)).to(q.dtype)
+    out = out + (qc @ starts[:, :, :-1]) * xi[None, :, None, :, None]
+    out = out.flatten(2, 3)[:, :, :n]
+    # The final state: padded tokens decay the last chunk's state, so take the
+    # state at the start of the last chunk and add its real tokens only.
+    real = chunk - pad
+    last_start = starts[:, :, -2]
+    zeta = _powers(log_eta, torch.arange(real - 1, -1, -1, device=q.device, dtype=log_eta.dtype)).to(q.dtype)
+    tail_k = kc[:, :, -1, :real] * zeta[None, :, :, None]
+    final = _powers(log_eta, torch.tensor(float(real), dtype=log_eta.dtype)).to(q.dtype)[None, :, None, None] * last_start
+    final = final + tail_k.transpose(-1, -2) @ vc[:, :, -1, :real]
+    return out, final
+
+
+def retention_on_states(q, k, v, log_eta, states):
+    """POP: ``P`` independent chunks, chunk ``p`` starting from ``states[:, :, p]``.
+
+    q, k, v: (B, H, P, L, d); states: (B, H, P, dk, dv). No state is returned:
+    prediction tokens never update it.
+    """
+    length = q.shape[3]
+    decay = causal_decay_matrix(log_eta, length).to(q.dtype)
+    out = ((q @ k.transpose(-1, -2)) * decay[None, :, None]) @ v
+    xi = _powers(log_eta, torch.arange(1, length + 1, device=q.device, dtype=log_eta.dtype)).to(q.dtype)
+    return out + (q @ states) * xi[None, :, None, :, None]
+
+
+# ----------------------------------------------------------------------------- layers
+
+
+class MultiScaleRetention(nn.Module):
+    def __init__(self, d_model: int, num_heads: int, log_eta: torch.Tensor):
+        super().__init__()
+        if d_model % num_heads:
+            raise ValueError(f"d_model {d_model} is not divisible by {num_heads} heads")
+        self.num_heads = num_heads
+        self.head_dim = d_model // num_heads
+        self.q_proj = nn.Linear(d_model, d_model)
+        self.k_proj = nn.Linear(d_model, d_model)
+        self.v_proj = nn.Linear(d_model, d_model)
+        self.g_proj = nn.Linear(d_model, d_model, bias=False)
+        self.out_proj = nn.Linear(d_model, d_model, bias=False)
+        self.group_norm = nn.GroupNorm(num_heads, d_model)
+        self.rotary = ThetaShift(self.head_dim)
+        self.register_buffer("log_eta", log_eta.clone(), persistent=False)
+
+    def _qkv(self, x, positions):
+        split = lambda t: t.unflatten(-1, (self.num_heads, self.head_dim)).movedim(-2, -3)  # (..., H, N, dh)
+        q = self.rotary(split(self.q_proj(x)), positions)
+        k = self.rotary(split(self.k_proj(x)), positions) / math.sqrt(self.head_dim)
+        return q, k, split(self.v_proj(x))
+
+    def _finish(self, x, o):
+        o = o.movedim(-3, -2).flatten(-2)  # (..., N, d)
+        shape = o.shape
+        o = self.group_norm(o.reshape(-1, shape[-1])).view(shape)
+        return self.out_proj(F.silu(self.g_proj(x)) * o)
+
+    def forward(self, x, positions, state=None, chunk: int | None = None, tokens_per_block: int | None = None,
+                pop_x=None, pop_positions=None, pop_on: Literal["blocks", "last"] = "blocks", recurrent: bool = False):
+        """x: (B, N, d) real tokens from absolute ``positions`` (N,). Returns
+        (out, final state, pop_out). ``pop_x`` (B, P, K_obs, d) are prediction tokens
+        run on the block states (``pop_on="blocks"``: P = T + 1 states S_0..S_T) or on
+        the final state only (``"last"``: P = 1), at ``pop_positions`` (P, K_obs)."""
+        q, k, v = self._qkv(x, positions)
+        if recurrent:
+            o, final = retention_recurrent(q, k, v, self.log_eta, state)
+        else:
+            o, final = retention_chunkwise(q, k, v, self.log_eta, chunk or x.shape[1], state)
+        pop_out = None
+        if pop_x is not None:
+            if pop_on == "blocks":
+                states = block_states(k, v, self.log_eta, tokens_per_block, state)
+            else:
+                states = final[:, :, None]
+            qp, kp, vp = self._qkv(pop_x, pop_positions[:, None])  # (B, P, H, Ko, dh)
+            qp, kp, vp = (t.transpose(1, 2) for t in (qp, kp, vp))  # (B, H, P, Ko, dh)
+            op = retention_on_states(qp, kp, vp, self.log_eta, states).transpose(1, 2)  # (B, P, H, Ko, dh)
+            pop_out = self._finish(pop_x, op)
+        return self._finish(x, o), final, pop_out
+
+
+class RetNetLayer(nn.Module):
+    def __init__(self, cfg: RetNetConfig, log_eta: torch.Tensor):
+        super().__init__()
+        d = cfg.d_model
+        self.ln1 = nn.LayerNorm(d)
+        self.retention = MultiScaleRetention(d, cfg.num_heads, log_eta)
+        self.ln2 = nn.LayerNorm(d)
+        self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_mult * d), nn.SiLU(), nn.Linear(cfg.ffn_mult * d, d))
+        self.dropout = nn.Dropout(cfg.dropout)
+
+    def _ffn(self, x):
+        return x + self.dropout(self.ffn(self.ln2(x)))
+
+    def forward(self, x, positions, state, pop_x=None, **kw):
+        r, final, pop_r = self.retention(self.ln1(x), positions, state,
+                                         pop_x=None if pop_x is None else self.ln1(pop_x), **kw)
+        x = self._ffn(x + self.dropout(r))
+        pop = None if pop_x is None else self._ffn(pop_x + self.dropout(pop_r))
+        return x, final, pop
+
+
+@dataclass
+class RetNetOutput:
+    hidden: torch.Tensor  # (B, N, d)
+    pop: torch.Tensor | None  # (B, P, K_obs, d)
+    states: list[torch.Tensor]  # per layer (B, H, dk, dv), after the last real token
+
+
+class RetNet(nn.Module):
+    """A stack of retention layers over blocks of ``tokens_per_block`` tokens, with
+    ``obs_tokens`` learned POP prediction tokens."""
+
+    def __init__(self, cfg: RetNetConfig, tokens_per_block: int, obs_tokens: int):
+        super().__init__()
+        self.cfg = cfg
+        self.tokens_per_block = tokens_per_block
+        self.obs_tokens = obs_tokens
+        log_eta = retention_decays(tokens_per_block, cfg.decay_blocks, cfg.num_heads).log()
+        self.layers = nn.ModuleList(RetNetLayer(cfg, log_eta) for _ in range(cfg.num_layers))
+        self.ln_f = nn.LayerNorm(cfg.d_model)
+        self.prediction_tokens = nn.Parameter(torch.randn(obs_tokens, cfg.d_model) * 0.02)
+
+    @property
+    def decays(self) -> torch.Tensor:
+        return self.layers[0].retention.log_eta.exp()
+
+    def forward(self, x: torch.Tensor, states: list[torch.Tensor] | None = None, start: int = 0,
+                pop: Literal["blocks", "last", "none"] = "blocks", chunk_tokens: int | None = None,
+                recurrent: bool = False) -> RetNetOutput:
+        """Run real tokens ``x`` (B, N, d) that start at absolute index ``start`` after
+        ``states``. ``pop="blocks"`` (N a multiple of K) predicts for every block
+        boundary, S_0 (before x) .. S_T; ``"last"`` only after the final token, which
+        must end a block."""
+        b, n, _ = x.shape
+        K = self.tokens_per_block
+        positions = torch.arange(start, start + n, device=x.device)
+        pop_x = pop_positions = None
+        if pop != "none":
+            if (start + n) % K:
+                raise ValueError(f"POP needs whole blocks: tokens {start}..{start + n} do not end a {K}-token block")
+            first_block = start // K
+            if pop == "blocks":
+                if start % K:
+                    raise ValueError("POP over all blocks needs the input to start at a block boundary")
+                block_ids = torch.arange(first_block, first_block + n // K + 1, device=x.device)
+            else:
+                block_ids = torch.tensor([(start + n) // K], device=x.device)
+            pop_positions = block_ids[:, None] * K + torch.arange(self.obs_tokens, device=x.device)
+            pop_x = self.prediction_tokens.expand(b, block_ids.numel(), -1, -1)
+        chunk = chunk_tokens or self.cfg.chunk_blocks * K
+        new_states = []
+        for i, layer in enumerate(self.layers):
+            x, s, pop_x = layer(x, positions, None if states is None else states[i], pop_x=pop_x,
+                                pop_positions=pop_positions, chunk=chunk, tokens_per_block=K,
+                                pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent)
+            new_states.append(s)
+        return RetNetOutput(self.ln_f(x), None if pop_x is None else self.ln_f(pop_x), new_states)

@@ -1,0 +1,99 @@
+"""The multi-modal observation tokenizer: one tokenizer per modality, composed
+in the fixed order images, vectors, categoricals, 2D categoricals (SPEC 2)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+from ...spec import MODALITY_ORDER, ModalitySpec, ObsSpec
+from .base import ModalityTokenizer, TokenizerOutput
+from .categorical import CategoricalTokenizer, GridTokenizer
+from .vector import VectorTokenizer
+
+
+@dataclass
+class TokenizerConfig:
+    """Settings of the per-modality tokenizers. ``image`` holds the keyword
+    arguments of :class:`simulus.nn.tokenizers.image.ImageTokenizerConfig`."""
+
+    image: dict[str, Any] = field(default_factory=dict)
+    vector_outer: float = 6.0
+    vector_points_per_segment: int = 32
+
+
+def build_modality_tokenizer(spec: ModalitySpec, cfg: TokenizerConfig) -> ModalityTokenizer:
+    if spec.kind == "image":
+        from .image import ImageTokenizer, ImageTokenizerConfig
+
+        image_cfg = ImageTokenizerConfig(**cfg.image)
+        if image_cfg.image_size != spec.shape[0] or spec.shape[0] != spec.shape[1]:
+            raise ValueError(f"image tokenizer is set for {image_cfg.image_size}px square frames, observations are {spec.shape}")
+        return ImageTokenizer(image_cfg)
+    if spec.kind == "vector":
+        return VectorTokenizer(spec.shape[0], cfg.vector_outer, cfg.vector_points_per_segment)
+    if spec.kind == "categorical":
+        return CategoricalTokenizer(spec.vocab)
+    if spec.kind == "grid":
+        return GridTokenizer(spec.shape, spec.vocab)
+    raise ValueError(f"no tokenizer for modality {spec.kind!r}")
+
+
+class MultiModalTokenizer(nn.Module):
+    """Tokenizes observation dicts ``{kind: tensor}``; reports the token layout."""
+
+    def __init__(self, obs_spec: ObsSpec, cfg: TokenizerConfig | None = None):
+        super().__init__()
+        cfg = cfg or TokenizerConfig()
+        self.obs_spec = obs_spec
+        self.tokenizers = nn.ModuleDict({m.kind: build_modality_tokenizer(m, cfg) for m in obs_spec.modalities})
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        return tuple(k for k in MODALITY_ORDER if k in self.tokenizers)
+
+    @property
+    def tokens_per_modality(self) -> dict[str, int]:
+        return {k: self.tokenizers[k].tokens_per_obs for k in self.kinds}
+
+    @property
+    def tokens_per_obs(self) -> int:
+        return sum(self.tokens_per_modality.values())
+
+    @property
+    def vocab_sizes(self) -> dict[str, tuple[int, ...]]:
+        return {k: self.tokenizers[k].vocab_sizes for k in self.kinds}
+
+    @property
+    def trainable(self) -> bool:
+        return any(t.trainable for t in self.tokenizers.values())
+
+    @property
+    def image(self) -> ModalityTokenizer | None:
+        return self.tokenizers["image"] if "image" in self.tokenizers else None
+
+    def codebook(self) -> torch.Tensor | None:
+        """The image codebook (the image-token embedding table downstream), detached."""
+        return None if self.image is None else self.image.embedding_table.detach()
+
+    @torch.no_grad()
+    def encode(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        missing = [k for k in self.kinds if k not in obs]
+        if missing:
+            raise KeyError(f"observation lacks modalities {missing}; has {sorted(obs)}")
+        return {k: self.tokenizers[k].encode(obs[k]) for k in self.kinds}
+
+    @torch.no_grad()
+    def decode(self, tokens: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return {k: self.tokenizers[k].decode(tokens[k]) for k in self.kinds}
+
+    def loss(self, obs: dict[str, torch.Tensor]) -> TokenizerOutput:
+        """Sum of the trainable tokenizers' losses (only the image VQ-VAE learns)."""
+        outs = {k: self.tokenizers[k].loss(obs[k]) for k in self.kinds if self.tokenizers[k].trainable}
+        if not outs:
+            raise TypeError("no modality of this observation has a trainable tokenizer")
+        logs = {f"{k}/{name}": v for k, out in outs.items() for name, v in out.logs.items()}
+        return TokenizerOutput(sum(o.loss for o in outs.values()), logs)

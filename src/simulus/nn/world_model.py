@@ -1,0 +1,267 @@
+"""The world model: multi-modal embedding, RetNet + POP backbone, observation,
+reward and termination heads, and the ensemble whose disagreement is the
+intrinsic reward (SPEC 3, 3b, 4).
+
+Alignment inside a training segment of ``T`` blocks (0-based, block ``t`` =
+observation ``o_t`` then action ``a_t``): POP call ``j`` (``j = 0..T``) runs on
+the state after blocks ``0..j-1``. It predicts ``o_j`` (for ``j < T``; the
+observation loss skips ``j < context``) and, from its LAST output, the reward
+``r_(j-1)`` and termination ``d_(j-1)`` that followed action ``a_(j-1)``
+(for ``j >= 1``). Reward and termination use the same latent.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .hl_gauss import HLGaussConfig, make_regression
+from .retnet import RetNet, RetNetConfig
+
+
+@dataclass
+class WorldModelConfig:
+    retnet: RetNetConfig = field(default_factory=RetNetConfig)
+    ensemble_size: int = 4
+    reward: HLGaussConfig = field(default_factory=HLGaussConfig)
+    # Real blocks the model is primed with before imagination; the observation
+    # loss skips the first ``context`` blocks of a training segment.
+    context: int = 2
+
+
+@dataclass
+class TokenLayout:
+    """What the world model needs to know about the tokens of one block."""
+
+    obs_tokens: dict[str, int]  # kind -> tokens per observation, in embedding order
+    obs_vocab: dict[str, tuple[int, ...]]  # kind -> vocab size per channel
+    action_tokens: int
+    action_vocab: int
+    # kind -> (tokens, vocab) bool mask of the values a token may take (categoricals)
+    valid_values: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def tokens_per_obs(self) -> int:
+        return sum(self.obs_tokens.values())
+
+    @property
+    def tokens_per_block(self) -> int:
+        return self.tokens_per_obs + self.action_tokens
+
+
+@dataclass
+class WorldModelOutput:
+    loss: torch.Tensor
+    per_sample_loss: torch.Tensor  # (B,) obs CE + reward loss, for replay priorities
+    logs: dict[str, torch.Tensor]
+
+
+def _mlp_head(d: int, hidden: int, out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.SiLU(), nn.Linear(hidden, out))
+
+
+class ObservationHeads(nn.Module):
+    """One MLP head per modality on the POP outputs (grid: one per channel)."""
+
+    def __init__(self, layout: TokenLayout, d: int):
+        super().__init__()
+        self.layout = layout
+        self.heads = nn.ModuleDict(
+            {kind: _mlp_head(d, 2 * d, sum(layout.obs_vocab[kind])) for kind in layout.obs_tokens}
+        )
+        for kind, mask in layout.valid_values.items():
+            self.register_buffer(f"valid_{kind}", mask, persistent=False)
+
+    def forward(self, pop: torch.Tensor) -> dict[str, list[torch.Tensor]]:
+        """pop: (..., K_obs, d) -> kind -> list (one per channel) of logits (..., tokens, vocab)."""
+        out, start = {}, 0
+        for kind, n in self.layout.obs_tokens.items():
+            logits = self.heads[kind](pop[..., start:start + n, :])
+            start += n
+            if kind in self.layout.valid_values:
+                logits = logits.masked_fill(~getattr(self, f"valid_{kind}"), -1e9)
+            out[kind] = list(logits.split(list(self.layout.obs_vocab[kind]), -1))
+        return out
+
+
+def observation_ce(logits: dict[str, list[torch.Tensor]], targets: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Cross-entropy per observation token (grid: summed over channels), averaged
+    over the observation's tokens: (...) with the leading shape of the targets."""
+    total, count = 0.0, 0
+    for kind, channels in logits.items():
+        tgt = targets[kind]
+        if tgt.dim() == channels[0].dim() - 1:  # one channel: (..., tokens)
+            tgt = tgt.unsqueeze(-1)
+        ce = sum(
+            F.cross_entropy(lg.flatten(0, -2).float(), tgt[..., c].flatten(), reduction="none").view(tgt.shape[:-1])
+            for c, lg in enumerate(channels)
+        )
+        total = total + ce.sum(-1)
+        count += ce.shape[-1]
+    return total / count
+
+
+def ensemble_jsd(member_logits: list[dict[str, list[torch.Tensor]]]) -> torch.Tensor:
+    """Jensen-Shannon divergence ``H(mean p_i) - mean H(p_i)`` of the members'
+    next-token distributions, averaged over each modality's tokens (grid: summed
+    over channels) and summed over modalities: (...) leading shape."""
+    total = 0.0
+    for kind in member_logits[0]:
+        per_token = 0.0
+        for c in range(len(member_logits[0][kind])):
+            logp = torch.stack([m[kind][c].float().log_softmax(-1) for m in member_logits])  # (E, ..., tok, V)
+            p = logp.exp()
+            mean_p = p.mean(0)
+            h_mean = -(mean_p * mean_p.clamp_min(1e-12).log()).sum(-1)
+            mean_h = -(p * logp).sum(-1).mean(0)
+            per_token = per_token + (h_mean - mean_h).clamp_min(0)
+        total = total + per_token.mean(-1)
+    return total
+
+
+def sample_tokens(logits: dict[str, list[torch.Tensor]], temperature: float = 1.0) -> dict[str, torch.Tensor]:
+    out = {}
+    for kind, channels in logits.items():
+        samples = [
+            torch.distributions.Categorical(logits=lg.float() / temperature).sample() for lg in channels
+        ]
+        out[kind] = samples[0] if len(samples) == 1 and kind != "grid" else torch.stack(samples, -1)
+    return out
+
+
+class MultiModalEmbedding(nn.Module):
+    """Per-modality embedding tables; image tokens use the tokenizer's codebook;
+    a grid cell is the mean of its channels' embeddings; then the action tokens."""
+
+    def __init__(self, layout: TokenLayout, d: int):
+        super().__init__()
+        self.layout = layout
+        self.d = d
+        self.tables = nn.ModuleDict()
+        for kind, vocab in layout.obs_vocab.items():
+            if kind == "image":
+                continue  # the codebook vectors are passed in at call time
+            if kind == "grid":
+                self.tables[kind] = nn.ModuleList(nn.Embedding(v, d) for v in vocab)
+            else:
+                self.tables[kind] = nn.Embedding(vocab[0], d)
+        self.action = nn.Embedding(layout.action_vocab, d)
+
+    def embed_obs(self, tokens: dict[str, torch.Tensor], codebook: torch.Tensor | None = None) -> torch.Tensor:
+        parts = []
+        for kind in self.layout.obs_tokens:
+            t = tokens[kind]
+            if kind == "image":
+                if codebook is None:
+                    raise ValueError("image tokens need the tokenizer's codebook as their embedding table")
+                if codebook.shape[1] != self.d:
+                    raise ValueError(f"codebook vectors are {codebook.shape[1]}-d, the world model is {self.d}-d")
+                parts.append(F.embedding(t, codebook))
+            elif kind == "grid":
+                parts.append(torch.stack([emb(t[..., c]) for c, emb in enumerate(self.tables[kind])]).mean(0))
+            else:
+                parts.append(self.tables[kind](t))
+        return torch.cat(parts, -2)
+
+    def forward(self, obs_tokens, action_tokens, codebook=None) -> torch.Tensor:
+        """(B, T, ...) tokens -> (B, T * K, d) block-interleaved embeddings."""
+        x = torch.cat([self.embed_obs(obs_tokens, codebook), self.action(action_tokens)], -2)
+        return x.flatten(1, 2)
+
+
+class WorldModel(nn.Module):
+    def __init__(self, layout: TokenLayout, cfg: WorldModelConfig | None = None):
+        super().__init__()
+        cfg = cfg or WorldModelConfig()
+        self.cfg = cfg
+        self.layout = layout
+        d = cfg.retnet.d_model
+        self.embedding = MultiModalEmbedding(layout, d)
+        self.backbone = RetNet(cfg.retnet, layout.tokens_per_block, layout.tokens_per_obs)
+        self.obs_heads = ObservationHeads(layout, d)
+        self.regression = make_regression(cfg.reward)
+        self.reward_head = nn.Sequential(nn.Linear(d, 2 * d), nn.SiLU(), nn.Linear(2 * d, self.regression.out_features))
+        self.termination_head = _mlp_head(d, d, 2)
+        self.ensemble = nn.ModuleList(ObservationHeads(layout, d) for _ in range(cfg.ensemble_size))
+
+    # ------------------------------------------------------------------ training
+    def forward(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor, rewards: torch.Tensor,
+                terminated: torch.Tensor, mask: torch.Tensor, codebook: torch.Tensor | None = None) -> WorldModelOutput:
+        """Losses on a batch of segments: tokens (B, T, ...), rewards/terminated/mask (B, T)."""
+        b, T = mask.shape
+        x = self.embedding(obs_tokens, action_tokens, codebook)
+        pop = self.backbone(x, pop="blocks").pop  # (B, T + 1, K_obs, d)
+        mask = mask.float()
+
+        # Observations o_0..o_(T-1) from POP calls 0..T-1; skip the context blocks.
+        obs_mask = mask.clone()
+        obs_mask[:, : self.cfg.context] = 0
+        obs_ce = observation_ce(self.obs_heads(pop[:, :T]), obs_tokens)  # (B, T)
+
+        # Reward and termination of block t from the last output of POP call t + 1.
+        latent = pop[:, 1:, -1]  # (B, T, d)
+        reward_loss = self.regression.loss(self.reward_head(latent), rewards)
+        term_logits = self.termination_head(latent).float()
+        term_loss = F.cross_entropy(term_logits.flatten(0, 1), terminated.long().flatten(), reduction="none").view(b, T)
+
+        # Ensemble on stop-gradient features; member m trains on its own share of the batch.
+        owner = torch.randperm(b, device=mask.device) % len(self.ensemble)
+        ens_ce = torch.zeros_like(obs_ce)
+        feats = pop[:, :T].detach()
+        for m, head in enumerate(self.ensemble):
+            rows = (owner == m).nonzero().squeeze(-1)
+            if rows.numel():
+                member_logits = head(feats[rows])
+                ens_ce[rows] = observation_ce(member_logits, {k: v[rows] for k, v in obs_tokens.items()})
+
+        def masked_mean(v, w):
+            return (v * w).sum() / w.sum().clamp_min(1.0)
+
+        obs_loss = masked_mean(obs_ce, obs_mask)
+        rew_loss = masked_mean(reward_loss, mask)
+        ter_loss = masked_mean(term_loss, mask)
+        ens_loss = masked_mean(ens_ce, obs_mask)
+        per_sample = (obs_ce * obs_mask).sum(1) / obs_mask.sum(1).clamp_min(1) + (reward_loss * mask).sum(1) / mask.sum(1).clamp_min(1)
+        with torch.no_grad():
+            reward_pred = self.regression.predict(self.reward_head(latent))
+            term_acc = masked_mean((term_logits.argmax(-1) == terminated.long()).float(), mask)
+            reward_mae = masked_mean((reward_pred - rewards.float()).abs(), mask)
+        logs = {"obs_loss": obs_loss, "reward_loss": rew_loss, "termination_loss": ter_loss,
+                "ensemble_loss": ens_loss, "termination_acc": term_acc, "reward_mae": reward_mae}
+        return WorldModelOutput(obs_loss + rew_loss + ter_loss + ens_loss, per_sample.detach(), logs)
+
+    # --------------------------------------------------------------- imagination
+    def initial_states(self) -> None:
+        return None
+
+    @torch.no_grad()
+    def observe(self, states, start: int, obs_tokens, action_tokens, codebook=None):
+        """Feed real blocks (B, C, ...) without predicting; returns (states, next start)."""
+        x = self.embedding(obs_tokens, action_tokens, codebook)
+        out = self.backbone(x, states, start=start, pop="none")
+        return out.states, start + x.shape[1]
+
+    @torch.no_grad()
+    def step(self, states, start: int, obs_tokens, action_tokens, codebook=None, temperature: float = 1.0):
+        """One imagination step: feed the block (o_t, a_t) (tokens (B, ...)), then one
+        POP call predicts o_(t+1), r_t, d_t and the ensemble disagreement.
+
+        Returns (states, next start, next obs tokens, reward, termination prob, jsd)."""
+        x = self.embedding({k: v[:, None] for k, v in obs_tokens.items()}, action_tokens[:, None], codebook)
+        out = self.backbone(x, states, start=start, pop="last")
+        pop = out.pop[:, 0]  # (B, K_obs, d)
+        next_tokens = sample_tokens(self.obs_heads(pop), temperature)
+        latent = pop[:, -1]
+        reward = self.regression.predict(self.reward_head(latent))
+        done_prob = self.termination_head(latent).float().softmax(-1)[:, 1]
+        jsd = ensemble_jsd([head(pop) for head in self.ensemble])
+        return out.states, start + x.shape[1], next_tokens, reward, done_prob, jsd
+
+
+def max_jsd_bound(vocab_sizes: dict[str, tuple[int, ...]], ensemble_size: int) -> float:
+    """Upper bound of :func:`ensemble_jsd`: per distribution min(log V, log E)."""
+    return sum(sum(min(math.log(v), math.log(ensemble_size)) for v in vocab) for vocab in vocab_sizes.values())

@@ -1,0 +1,142 @@
+"""SPEC 3b, 4, 7: world-model alignment, ensemble stop-gradient, imagination."""
+
+import pytest
+import torch
+
+from simulus.nn.controller import ControllerConfig
+from simulus.nn.factory import build_networks
+from simulus.nn.imagination import imagine
+from simulus.nn.retnet import RetNetConfig
+from simulus.nn.world_model import WorldModelConfig
+from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
+
+SPEC = ObsSpec((ModalitySpec("vector", (3,)), ModalitySpec("categorical", (2,), (3, 4)),
+                ModalitySpec("grid", (2, 2), (3, 2))))
+
+
+def _nets(action=ActionSpec("discrete", 3), context=1, **ctrl):
+    torch.manual_seed(0)
+    wm_cfg = WorldModelConfig(retnet=RetNetConfig(d_model=16, num_layers=2, num_heads=2, dropout=0.0, decay_blocks=(1, 2)),
+                              context=context)
+    return build_networks(SPEC, action, world_model=wm_cfg,
+                          controller=ControllerConfig(lstm_dim=16, fuser=(16,), embed_dim=4, **ctrl))
+
+
+def _batch(nets, b=4, T=5):
+    g = torch.Generator().manual_seed(1)
+    obs = {"vector": torch.randn(b, T, 3, generator=g), "categorical": torch.stack(
+        [torch.randint(0, 3, (b, T), generator=g), torch.randint(0, 4, (b, T), generator=g)], -1),
+        "grid": torch.stack([torch.randint(0, 3, (b, T, 2, 2), generator=g), torch.randint(0, 2, (b, T, 2, 2), generator=g)], -1)}
+    tokens = nets.tokenizer.encode(obs)
+    if nets.action_tokenizer.continuous:
+        act = torch.rand(b, T, nets.action_tokenizer.tokens_per_action, generator=g) * 2 - 1
+    else:
+        act = torch.randint(0, 3, (b, T), generator=g)
+    return tokens, nets.action_tokenizer.encode(act), act
+
+
+def _embedding_grad(nets, tokens, act_tok, mask, key):
+    wm = nets.world_model.eval()
+    captured = {}
+
+    def hook(_m, _inp, out):
+        out.retain_grad()
+        captured["x"] = out
+        return out
+
+    h = wm.embedding.register_forward_hook(hook)
+    b, T = mask.shape
+    out = wm(tokens, act_tok, torch.randn(b, T), torch.randint(0, 2, (b, T)), mask)
+    h.remove()
+    out.logs[key].backward()
+    K = wm.layout.tokens_per_block
+    return captured["x"].grad.abs().sum(-1).view(b, T, K)  # per block, per token
+
+
+@pytest.mark.parametrize("key", ["termination_loss", "reward_loss"])
+def test_spec3b_reward_and_termination_follow_the_action_of_their_block(key):
+    """d_t and r_t follow a_t: their loss must depend on a_t and on nothing after block t.
+    A head trained one step off (on the state before a_t) fails this."""
+    nets = _nets()
+    tokens, act_tok, _ = _batch(nets)
+    t = 2
+    mask = torch.zeros(4, 5)
+    mask[:, : t + 1] = 1
+    g = _embedding_grad(nets, tokens, act_tok, mask, key)
+    K_obs = nets.world_model.layout.tokens_per_obs
+    assert g[:, t, K_obs:].sum() > 0  # the action a_t of block t
+    assert g[:, t + 1:].sum() == 0  # nothing of later blocks
+
+
+def test_spec3b_observation_loss_does_not_see_its_target():
+    nets = _nets(context=3)
+    tokens, act_tok, _ = _batch(nets)
+    mask = torch.zeros(4, 5)
+    mask[:, :4] = 1  # obs targets: block 3 only (context 3 masks 0..2)
+    g = _embedding_grad(nets, tokens, act_tok, mask, "obs_loss")
+    assert g[:, 3:].sum() == 0
+    assert g[:, 2].sum() > 0
+
+
+def test_spec4_ensemble_loss_does_not_reach_the_backbone():
+    nets = _nets()
+    tokens, act_tok, _ = _batch(nets)
+    wm = nets.world_model
+    out = wm(tokens, act_tok, torch.randn(4, 5), torch.zeros(4, 5), torch.ones(4, 5))
+    out.logs["ensemble_loss"].backward()
+    for name, p in wm.named_parameters():
+        if name.startswith("ensemble."):
+            continue
+        assert p.grad is None or p.grad.abs().sum() == 0, name
+    assert all(p.grad is not None for p in wm.ensemble.parameters())
+    assert out.per_sample_loss.shape == (4,)
+
+
+def test_spec4_each_member_trains_on_its_own_share():
+    nets = _nets()
+    tokens, act_tok, _ = _batch(nets, b=8)
+    wm = nets.world_model
+    seen = []
+    for m, head in enumerate(wm.ensemble):
+        head.register_forward_hook(lambda _m, inp, _o, m=m: seen.append((m, inp[0].shape[0])))
+    wm(tokens, act_tok, torch.randn(8, 5), torch.zeros(8, 5), torch.ones(8, 5))
+    assert sorted(seen) == [(m, 2) for m in range(4)]
+
+
+@pytest.mark.parametrize("action", [ActionSpec("discrete", 3), ActionSpec("continuous", 2)])
+def test_spec7_imagination_shapes_and_context_alignment(action):
+    nets = _nets(action, context=2)
+    b, L, H = 3, 6, 4
+    tokens, act_tok, acts = _batch(nets, b=b, T=L)
+    mask = torch.ones(b, L)
+    ro = imagine(nets.world_model, nets.controller, tokens, act_tok, acts, mask, nets.action_tokenizer, H, 2)
+    assert ro.extrinsic.shape == (b, H) and ro.intrinsic.shape == (b, H) and ro.value_logits.shape[:2] == (b, H + 1)
+    assert torch.all(ro.intrinsic >= 0)
+    # The rollout's first observation is the last real step: the one the WM context ends with.
+    for k in tokens:
+        torch.testing.assert_close(ro.obs_tokens[k][:, 0], tokens[k][:, L - 1])
+    out = nets.controller.loss(ro.logits, ro.actions, ro.value_logits, ro.rewards(1.0, 1.0), ro.dones)
+    out.loss.backward()
+    assert nets.controller.actor.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in nets.world_model.parameters())
+
+
+def test_spec7_imagination_rejects_padded_context():
+    nets = _nets(context=2)
+    tokens, act_tok, acts = _batch(nets, b=2, T=4)
+    mask = torch.ones(2, 4)
+    mask[0, 2] = 0
+    with pytest.raises(ValueError, match="context"):
+        imagine(nets.world_model, nets.controller, tokens, act_tok, acts, mask, nets.action_tokenizer, 3, 2)
+
+
+def test_spec7_burn_in_feeds_actions():
+    """Burn-in interleaves actions like acting does: changing a burn-in action changes the state."""
+    from simulus.nn.imagination import burn_in
+    nets = _nets()
+    tokens, _, acts = _batch(nets, b=2, T=4)
+    s1 = burn_in(nets.controller, tokens, acts, torch.ones(2, 4))
+    acts2 = acts.clone()
+    acts2[:, 1] = (acts2[:, 1] + 1) % 3
+    s2 = burn_in(nets.controller, tokens, acts2, torch.ones(2, 4))
+    assert not torch.allclose(s1.cores[0][0], s2.cores[0][0])
