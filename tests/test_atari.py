@@ -359,3 +359,17 @@ def test_all_26_games_construct_and_reset():
             assert obs["image"].shape == (64, 64, 3), game
             assert obs["image"].dtype == np.uint8, game
             assert info["noops"] == 1, game
+
+
+def test_passes_gymnasium_env_checker_and_spec_rebuilds_env():
+    from gymnasium.utils.env_checker import check_env
+
+    with atari("Pong", train=True, seed=1) as env:
+        with pytest.warns(UserWarning, match="different from the unwrapped"):
+            check_env(env, skip_render_check=True)
+        rebuilt = env.spec.make()
+        try:
+            assert isinstance(rebuilt, AtariProtocolWrapper)
+            assert rebuilt.protocol == env.protocol
+        finally:
+            rebuilt.close()

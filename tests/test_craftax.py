@@ -1,48 +1,54 @@
 """Tests of the Craftax wrapper (simulus.envs.craftax).
 
-Skipped unless the optional extra is installed (``pip install 'simulus[craftax]'``).
-One environment is shared by the whole module: compiling craftax's reset and
-step takes about a minute on a CPU the first time; later runs load them from
-the persistent JAX compilation cache (``~/.cache/simulus/jax`` or
-``$SIMULUS_JAX_CACHE``) in a few seconds.
+Everything but the missing-extra test is skipped unless the optional extra is
+installed (``pip install 'simulus[craftax]'``). One environment is shared by
+the whole module: compiling craftax's reset and step takes about a minute on a
+CPU the first time; later runs load them from the persistent JAX compilation
+cache (``~/.cache/simulus/jax`` or ``$SIMULUS_JAX_CACHE``) in a few seconds.
 """
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
+from gymnasium import spaces
 
-pytest.importorskip("craftax", reason="Craftax tests need the optional extra: pip install 'simulus[craftax]'")
+from simulus.envs.craftax import CRAFTAX_GRID_VOCAB, make_craftax_env
 
-import jax.numpy as jnp  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-
-from simulus.envs.craftax import CRAFTAX_GRID_VOCAB, make_craftax_env  # noqa: E402
+SKIP_REASON = "Craftax tests need the optional extra: pip install 'simulus[craftax]'"
 
 
 @pytest.fixture(scope="module")
 def env():
+    pytest.importorskip("craftax", reason=SKIP_REASON)
     env = make_craftax_env(seed=0)
     yield env
     env.close()
 
 
-def _token_count(observation_space: spaces.Dict) -> dict[str, int]:
-    grid = observation_space["grid"].nvec
-    return {
-        "grid": grid.shape[0] * grid.shape[1],
-        "categorical": observation_space["categorical"].nvec.shape[0],
-        "vector": observation_space["vector"].shape[0],
-    }
+@pytest.fixture(scope="module")
+def jnp():
+    return pytest.importorskip("jax.numpy", reason=SKIP_REASON)
+
+
+def test_missing_extra_raises_import_error_naming_it(monkeypatch):
+    for name in [m for m in sys.modules if m == "craftax" or m.startswith("craftax.")] + ["craftax"]:
+        monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(ImportError, match=r"pip install 'simulus\[craftax\]'"):
+        make_craftax_env()
 
 
 def test_spaces_split_into_147_tokens_and_43_actions(env):
     space = env.observation_space
     assert list(space.spaces) == ["vector", "categorical", "grid"]
-    assert _token_count(space) == {"grid": 99, "categorical": 1, "vector": 47}
-    assert space["grid"].nvec.shape == (9, 11, 4)
-    assert np.all(space["grid"].nvec == np.array(CRAFTAX_GRID_VOCAB))
-    assert CRAFTAX_GRID_VOCAB == (37, 5, 40, 20)
+    grid = space["grid"].nvec
+    assert grid.shape == (9, 11, 4)
+    tokens = grid.shape[0] * grid.shape[1] + space["categorical"].nvec.shape[0] + space["vector"].shape[0]
+    assert (grid.shape[0] * grid.shape[1], space["categorical"].nvec.shape[0], space["vector"].shape[0]) == (99, 1, 47)
+    assert tokens == 147
+    assert np.all(grid == np.array(CRAFTAX_GRID_VOCAB)) and CRAFTAX_GRID_VOCAB == (37, 5, 40, 20)
     assert np.all(space["categorical"].nvec == [4])
     assert space["vector"].dtype == np.float32
     assert isinstance(env.action_space, spaces.Discrete) and env.action_space.n == 43
@@ -58,8 +64,6 @@ def test_random_steps_stay_in_vocab_and_reset_after_termination(env):
         obs, reward, terminated, truncated, _ = env.step(int(rng.integers(43)))
         assert env.observation_space.contains(obs)
         assert isinstance(reward, float)
-        # The direction token is the game's facing direction (craftax counts from 1).
-        assert obs["categorical"][0] == int(env.state.player_direction) - 1
         seen_mobs.update(np.unique(obs["grid"][..., 2]).tolist())
         if terminated or truncated:
             episodes_ended += 1
@@ -74,40 +78,77 @@ def test_random_steps_stay_in_vocab_and_reset_after_termination(env):
     assert len(seen_mobs) > 1, "some mob should come into view"
 
 
-def test_forced_death_terminates_and_reset_starts_a_new_world(env):
+def test_tokens_match_the_flat_symbolic_observation(env):
+    """Decode craftax's own flat observation independently and compare with the tokens."""
+    import jax
+
+    get_obs = jax.jit(env.craftax_env.get_obs)
+    obs, _ = env.reset(seed=5)
+    rng = np.random.default_rng(5)
+    checked_mob_cells = 0
+    for t in range(120):
+        if t:
+            obs, _, terminated, truncated, _ = env.step(int(rng.choice([1, 2, 3, 4, 5])))
+            if terminated or truncated:
+                obs, _ = env.reset()
+        flat = np.asarray(get_obs(env.state))
+        assert flat.shape == (9 * 11 * 83 + 51,)
+        cells, features = flat[: 9 * 11 * 83].reshape(9, 11, 83), flat[9 * 11 * 83 :]
+        grid = obs["grid"]
+        for channel, (lo, hi) in enumerate([(0, 37), (37, 42)]):
+            one_hot = cells[..., lo:hi]
+            expected = np.where(one_hot.any(-1), one_hot.argmax(-1), 0)
+            np.testing.assert_array_equal(grid[..., channel], expected)
+        mobs = cells[..., 42:82]
+        expected_mob = np.where(mobs.any(-1), mobs.argmax(-1) + 1, 0)
+        np.testing.assert_array_equal(grid[..., 2], expected_mob)
+        checked_mob_cells += int((expected_mob > 0).sum())
+        np.testing.assert_array_equal(grid[..., 3] > 0, cells[..., 82] > 0)
+        assert obs["categorical"][0] == features[31:35].argmax() == int(env.state.player_direction) - 1
+        np.testing.assert_allclose(obs["vector"], np.concatenate([features[:31], features[35:]]), rtol=1e-6, atol=1e-7)
+    assert checked_mob_cells > 0
+
+
+def test_forced_death_terminates_and_reset_starts_a_new_world(env, jnp):
     env.reset(seed=2)
     env.state = env.state.replace(player_health=jnp.zeros_like(env.state.player_health))
     _, _, terminated, truncated, _ = env.step(0)
     assert (terminated, truncated) == (True, False)
-    obs, _ = env.reset()
+    env.reset()
     _, _, terminated, truncated, _ = env.step(0)
     assert (terminated, truncated) == (False, False)
     assert int(env.state.timestep) == 1
 
 
-def test_time_limit_truncates(env):
+def test_time_limit_truncates(env, jnp):
     env.reset(seed=3)
-    limit = env._params.max_timesteps
+    limit = env.env_params.max_timesteps
     env.state = env.state.replace(timestep=jnp.asarray(limit - 1, dtype=env.state.timestep.dtype))
     _, _, terminated, truncated, _ = env.step(0)
     assert (terminated, truncated) == (False, True)
 
 
-def test_light_channel_and_dark_cells(env):
+def test_light_level_channel_and_dark_cells(env):
     env.reset(seed=4)
     state = env.state
     level = int(state.player_level)
-    light = state.light_map.at[level].set(0.37)
     row, col = (int(x) for x in state.player_position)
-    # Darken the cell right of the player (grid cell (4, 6)).
-    light = light.at[level, row, col + 1].set(0.03)
+    light = state.light_map.at[level].set(0.37)
+    light = light.at[level, row, col + 1].set(0.03)  # darken the cell right of the player
     env.state = state.replace(light_map=light)
     obs, *_ = env.step(0)  # NOOP leaves the light map alone
     grid = obs["grid"]
     lit = np.ones((9, 11), bool)
-    lit[4, 6] = False
+    lit[4, 6] = False  # the player sits at (4, 5) of the 9 x 11 view
     assert np.all(grid[..., 3][lit] == 7)  # floor(0.37 / 0.05)
-    assert grid[4, 6].tolist() == [0, 0, 0, 0]  # dark: no block/item/mob, light 0
+    assert grid[4, 6].tolist() == [0, 0, 0, 0]  # dark: no block / item / mob, light level 0
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")
+def test_gymnasium_env_checker_passes(env):
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(env, skip_render_check=True)
 
 
 def test_seeding_is_deterministic(env):

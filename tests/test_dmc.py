@@ -63,6 +63,13 @@ def test_every_task_constructs_and_matches_its_spaces(task):
     env.close()
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")
+def test_gymnasium_env_checker_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(make_dmc_env("cartpole-swingup", seed=0), skip_render_check=True)
+
+
 def test_unknown_task_raises_naming_it_and_listing_valid_ones():
     with pytest.raises(ValueError) as excinfo:
         make_dmc_env("walker-fly")

@@ -13,7 +13,15 @@ from simulus.nn.retnet import (
     retention_recurrent,
 )
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """Exactness tests run in float64; the default dtype is restored afterwards."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 
 def _qkv(b=2, h=3, n=23, d=4, seed=0):

@@ -162,7 +162,10 @@ def atari_env_id(game: str) -> str:
 
 
 def atari_observation_space(size: int = 64) -> spaces.Dict:
-    """Return the observation space of every Atari env: ``{"image": Box(0, 255, (size, size, 3), uint8)}``."""
+    """Return the observation space of every Atari env.
+
+    It is ``Dict({"image": Box(0, 255, (size, size, 3), uint8)})``.
+    """
     return spaces.Dict(
         {IMAGE_KEY: spaces.Box(low=0, high=255, shape=(size, size, 3), dtype=np.uint8)}
     )
@@ -268,7 +271,7 @@ class AtariProtocol:
         )
 
 
-class AtariProtocolWrapper(gymnasium.Wrapper):
+class AtariProtocolWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """Apply :class:`AtariProtocol` to a raw ALE env (see the module docstring).
 
     The wrapped env must behave like the raw ALE env built by
@@ -291,12 +294,16 @@ class AtariProtocolWrapper(gymnasium.Wrapper):
         protocol: The protocol settings.
         seed: Seed used by the first ``reset`` that is not given one; it seeds
             both the emulator and the no-op sampler.
+
+    The constructor arguments are recorded, so ``env.spec.make()`` rebuilds
+    the whole env (raw ALE env included).
     """
 
     def __init__(
         self, env: gymnasium.Env, protocol: AtariProtocol, seed: int | None = None
     ) -> None:
-        super().__init__(env)
+        gymnasium.utils.RecordConstructorArgs.__init__(self, protocol=protocol, seed=seed)
+        gymnasium.Wrapper.__init__(self, env)
         import cv2  # deferred: optional dependency of the ``atari`` extra
 
         self._cv2 = cv2

@@ -290,6 +290,16 @@ class CraftaxEnv(gym.Env):
         self._state = value
 
     @property
+    def craftax_env(self):
+        """The wrapped craftax environment (built with ``auto_reset=False``)."""
+        return self._env
+
+    @property
+    def env_params(self):
+        """The craftax ``EnvParams`` in use (e.g. ``max_timesteps``)."""
+        return self._params
+
+    @property
     def achievement_names(self) -> tuple[str, ...]:
         """Names of the entries of ``info["achievements"]``."""
         return self._achievement_names

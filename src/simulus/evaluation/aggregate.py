@@ -140,7 +140,37 @@ def rectangular_matrix(
     return tasks, matrix, dropped
 
 
+def _trimmed_mean(values: np.ndarray, proportion: float = 0.25) -> float:
+    """``scipy.stats.trim_mean`` of a 1-D array, without its per-call overhead.
+
+    Cuts ``int(proportion * n)`` values from each end of the sorted array, as
+    scipy does; rliable's IQM is this with ``proportion = 0.25`` on all scores.
+    """
+    n = values.size
+    cut = int(proportion * n)
+    return float(np.sort(values)[cut : n - cut].mean())
+
+
 def _all_metrics(scores: np.ndarray) -> np.ndarray:
+    """The four metrics of a ``(runs x tasks)`` matrix, in :data:`METRICS` order.
+
+    Numerically the ``rliable.metrics.aggregate_*`` functions (the tests check
+    it); evaluated once per bootstrap replication, so the IQM skips scipy's
+    wrapper, which costs more than the trimmed mean itself.
+    """
+    task_means = scores.mean(axis=0)
+    return np.array(
+        [
+            _trimmed_mean(scores.ravel()),
+            float(np.median(task_means)),
+            float(task_means.mean()),
+            float(GAMMA - np.minimum(scores, GAMMA).mean()),
+        ]
+    )
+
+
+def _rliable_metrics(scores: np.ndarray) -> np.ndarray:
+    """The four metrics computed by :mod:`rliable.metrics` itself."""
     return np.array(
         [
             rly_metrics.aggregate_iqm(scores),
@@ -152,8 +182,8 @@ def _all_metrics(scores: np.ndarray) -> np.ndarray:
 
 
 def point_estimates(scores: np.ndarray) -> dict[str, float]:
-    """IQM, median, mean and optimality gap of a ``(runs x tasks)`` matrix."""
-    return dict(zip(METRICS, (float(v) for v in _all_metrics(np.asarray(scores, dtype=float)))))
+    """IQM, median, mean and optimality gap of a ``(runs x tasks)`` matrix (rliable's)."""
+    return dict(zip(METRICS, (float(v) for v in _rliable_metrics(np.asarray(scores, dtype=float)))))
 
 
 def interval_estimates(
@@ -180,10 +210,10 @@ def interval_estimates(
     for name, scores in matrices.items():
         scores = np.asarray(scores, dtype=float)
         with seeded_numpy_rng(seed):
-            points, intervals = rly.get_interval_estimates(
+            _, intervals = rly.get_interval_estimates(
                 {name: scores}, _all_metrics, reps=reps, confidence_interval_size=confidence
             )
-        point, ci = points[name], intervals[name]
+        point, ci = _rliable_metrics(scores), intervals[name]
         out[name] = {
             metric: Estimate(float(point[i]), float(ci[0, i]), float(ci[1, i])) for i, metric in enumerate(METRICS)
         }

@@ -78,6 +78,14 @@ CURVE_MAX_REPS = 2000
 
 BENCHMARK_TITLES = {"atari": "Atari 100K", "dmc": "DMC proprioception 500K", "craftax": "Craftax-1M", "gym": "gym"}
 
+SCORE_LABELS = {
+    "atari": "human-normalised score",
+    "dmc": "return / 1000",
+    "craftax": "return / 226 (fraction of max)",
+    "gym": "raw return",
+}
+"""Short axis labels of the normalised score of each benchmark."""
+
 
 class ReportError(RuntimeError):
     """Nothing to report (no usable run and no baseline)."""
@@ -201,12 +209,12 @@ class Report:
             f"- Normalised score: {NORMALIZATION[self.benchmark]}.",
             f"- {s['confidence']:.0%} stratified bootstrap CIs ({s['reps']} replications, seed {s['seed']}); "
             "IQM and optimality gap (gamma = 1) over all run x task scores, median and mean of per-task means.",
-            f"- Unequal seed counts: {s['unequal_seeds']}",
+            f"- Unequal seed counts: {s['unequal_seeds']}.",
             f"- Inputs: {len(self.inputs['used'])} result file(s) used, {len(self.inputs['skipped'])} skipped.",
-            "",
-            "## Aggregates",
-            "",
         ]
+        if self.benchmark == "gym":
+            lines.append("- Scores are raw returns: the optimality gap (gamma = 1) is not meaningful here.")
+        lines += ["", "## Aggregates", ""]
         show_superhuman = self.benchmark == "atari"
         header = ["Method", "Kind", "Tasks", "Runs/task"] + [agg.METRIC_LABELS[m] for m in agg.METRICS]
         if show_superhuman:
@@ -563,15 +571,18 @@ def write_report(report: Report, out_dir: str | os.PathLike[str], figures: bool 
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     if figures:
-        xlabel = f"Normalised score: {NORMALIZATION[report.benchmark]}"
+        label = SCORE_LABELS[report.benchmark]
         estimates = {name: m.estimates for name, m in report.methods.items()}
-        written["aggregates"] = agg.plot_interval_estimates(estimates, out / "aggregates.png", xlabel=xlabel)
+        written["aggregates"] = agg.plot_interval_estimates(estimates, out / "aggregates.png", xlabel=label)
         if report.taus is not None and report.profiles:
             written["performance_profile"] = agg.plot_performance_profiles(
-                report.taus, report.profiles, report.profile_cis, out / "performance_profile.png"
+                report.taus, report.profiles, report.profile_cis, out / "performance_profile.png",
+                xlabel=rf"{label} ($\tau$)",
             )
         if report.curves:
-            written["sample_efficiency"] = agg.plot_sample_efficiency(report.curves, out / "sample_efficiency.png")
+            written["sample_efficiency"] = agg.plot_sample_efficiency(
+                report.curves, out / "sample_efficiency.png", ylabel=f"IQM {label}"
+            )
     data = report.to_json()
     data["figures"] = {name: path.name for name, path in written.items()}
     path = out / "report.json"

@@ -185,8 +185,9 @@ def write_result(path: str | os.PathLike[str], **fields: Any) -> Path:
     """Validate ``fields`` as a result and write them to ``path`` atomically.
 
     ``format`` and ``version`` are filled in when not given, and
-    ``final_mean_return`` is computed from ``final_returns`` when absent. If
-    ``path`` is a directory, the file is written as ``path/results.json``.
+    ``final_mean_return`` is computed from ``final_returns`` when absent. A
+    ``path`` that is a directory or does not end in ``.json`` is taken as the run
+    directory: the file is written as ``path/results.json``.
 
     Returns:
         The path of the written file.
@@ -197,7 +198,7 @@ def write_result(path: str | os.PathLike[str], **fields: Any) -> Path:
     from simulus import __version__
 
     path = Path(path)
-    if path.is_dir():
+    if path.is_dir() or path.suffix.lower() != ".json":
         path = path / RESULT_FILENAME
     fields.setdefault("format", RESULT_FORMAT)
     fields.setdefault("version", __version__)

@@ -121,8 +121,8 @@ class ReturnScale(nn.Module):
 
     @torch.no_grad()
     def update(self, returns: torch.Tensor) -> torch.Tensor:
-        q = torch.tensor([p / 100 for p in self.percentiles], device=returns.device)
-        lo, hi = torch.quantile(returns.detach().float().flatten(), q)
+        flat = returns.detach().float().flatten()
+        lo, hi = torch.quantile(flat, torch.tensor([p / 100 for p in self.percentiles], device=flat.device))
         self.ranges[self.count % self.ranges.numel()] = hi - lo
         self.count += 1
         return self.value

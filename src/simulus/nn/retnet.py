@@ -30,6 +30,7 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
+import torch.utils.checkpoint
 from torch import nn
 
 
@@ -44,6 +45,9 @@ class RetNetConfig:
     decay_blocks: tuple[float, float] = (4.0, 16.0)
     # Training-time chunk length in blocks; the result does not depend on it.
     chunk_blocks: int = 5
+    # Recompute each layer in the backward pass instead of storing its
+    # activations: about a third more compute for a fraction of the memory.
+    activation_checkpointing: bool = False
 
 
 def retention_decays(tokens_per_block: int, decay_blocks: tuple[float, float], num_heads: int) -> torch.Tensor:
@@ -58,23 +62,22 @@ def retention_decays(tokens_per_block: int, decay_blocks: tuple[float, float], n
 # ----------------------------------------------------------------------------- rotary
 
 
-class ThetaShift(nn.Module):
-    """RetNet's rotary "theta shift" (xPos without the scale), on absolute token indices."""
+def rotary_tables(positions: torch.Tensor, head_dim: int, dtype: torch.dtype, base: float = 10000.0):
+    """cos / sin tables of RetNet's "theta shift" (xPos without its scale) at integer
+    ``positions`` (any shape): (*positions.shape, head_dim) each. Computed once per
+    forward pass and shared by every layer."""
+    if head_dim % 2:
+        raise ValueError(f"head dimension must be even for rotary positions, got {head_dim}")
+    angle = 1.0 / base ** torch.linspace(0, 1, head_dim // 2, dtype=torch.float64, device=positions.device)
+    phase = positions.to(torch.float64).unsqueeze(-1) * angle.repeat_interleave(2)
+    return phase.cos().to(dtype), phase.sin().to(dtype)
 
-    def __init__(self, head_dim: int, base: float = 10000.0):
-        super().__init__()
-        if head_dim % 2:
-            raise ValueError(f"head dimension must be even for rotary positions, got {head_dim}")
-        angle = 1.0 / base ** torch.linspace(0, 1, head_dim // 2, dtype=torch.float64)
-        self.register_buffer("angle", angle.repeat_interleave(2), persistent=False)
 
-    def forward(self, x: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
-        """Rotate ``x`` (..., N, d) at integer ``positions`` (N,) or broadcastable (..., N)."""
-        phase = positions.to(torch.float64).unsqueeze(-1) * self.angle
-        cos, sin = phase.cos().to(x.dtype), phase.sin().to(x.dtype)
-        pairs = x.unflatten(-1, (-1, 2))
-        rotated = torch.stack((-pairs[..., 1], pairs[..., 0]), -1).flatten(-2)
-        return x * cos + rotated * sin
+def rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate consecutive pairs (x_2i, x_2i+1) of the last dimension by the tabled angles."""
+    pairs = x.unflatten(-1, (-1, 2))
+    rotated = torch.stack((-pairs[..., 1], pairs[..., 0]), -1).flatten(-2)
+    return x * cos + rotated * sin
 
 
 # ------------------------------------------------------------------ retention algebra
@@ -179,6 +182,20 @@ def retention_on_states(q, k, v, log_eta, states):
 # ----------------------------------------------------------------------------- layers
 
 
+class HeadNorm(nn.Module):
+    """Per-head normalisation of retention outputs (a GroupNorm with one group per
+    head), applied in the (B, H, N, d_head) layout without reshaping."""
+
+    def __init__(self, num_heads: int, head_dim: int, eps: float = 1e-5):
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(num_heads, 1, head_dim))
+        self.bias = nn.Parameter(torch.zeros(num_heads, 1, head_dim))
+
+    def forward(self, o: torch.Tensor) -> torch.Tensor:
+        return F.layer_norm(o, o.shape[-1:], eps=self.eps) * self.weight + self.bias
+
+
 class MultiScaleRetention(nn.Module):
     def __init__(self, d_model: int, num_heads: int, log_eta: torch.Tensor):
         super().__init__()
@@ -186,34 +203,33 @@ class MultiScaleRetention(nn.Module):
             raise ValueError(f"d_model {d_model} is not divisible by {num_heads} heads")
         self.num_heads = num_heads
         self.head_dim = d_model // num_heads
-        self.q_proj = nn.Linear(d_model, d_model)
-        self.k_proj = nn.Linear(d_model, d_model)
-        self.v_proj = nn.Linear(d_model, d_model)
+        self.qkv_proj = nn.Linear(d_model, 3 * d_model)
         self.g_proj = nn.Linear(d_model, d_model, bias=False)
         self.out_proj = nn.Linear(d_model, d_model, bias=False)
-        self.group_norm = nn.GroupNorm(num_heads, d_model)
-        self.rotary = ThetaShift(self.head_dim)
+        self.head_norm = HeadNorm(num_heads, self.head_dim)
         self.register_buffer("log_eta", log_eta.clone(), persistent=False)
+        self.scale = 1.0 / math.sqrt(self.head_dim)
 
-    def _qkv(self, x, positions):
-        split = lambda t: t.unflatten(-1, (self.num_heads, self.head_dim)).movedim(-2, -3)  # (..., H, N, dh)
-        q = self.rotary(split(self.q_proj(x)), positions)
-        k = self.rotary(split(self.k_proj(x)), positions) / math.sqrt(self.head_dim)
-        return q, k, split(self.v_proj(x))
+    def _qkv(self, x, rot):
+        """x (*lead, N, d) -> q, k, v (*lead, H, N, dh), q and k rotated, k scaled."""
+        lead = x.dim() - 2
+        qkv = self.qkv_proj(x).unflatten(-1, (3, self.num_heads, self.head_dim))  # (*lead, N, 3, H, dh)
+        qkv = qkv.permute(lead + 1, *range(lead), lead + 2, lead, lead + 3).contiguous()  # (3, *lead, H, N, dh)
+        cos, sin = rot
+        qk = rotate(qkv[:2], cos, sin)
+        return qk[0], qk[1] * self.scale, qkv[2]
 
     def _finish(self, x, o):
-        o = o.movedim(-3, -2).flatten(-2)  # (..., N, d)
-        shape = o.shape
-        o = self.group_norm(o.reshape(-1, shape[-1])).view(shape)
+        o = self.head_norm(o).transpose(-2, -3).flatten(-2)  # (*lead, N, d)
         return self.out_proj(F.silu(self.g_proj(x)) * o)
 
-    def forward(self, x, positions, state=None, chunk: int | None = None, tokens_per_block: int | None = None,
-                pop_x=None, pop_positions=None, pop_on: Literal["blocks", "last"] = "blocks", recurrent: bool = False):
-        """x: (B, N, d) real tokens from absolute ``positions`` (N,). Returns
-        (out, final state, pop_out). ``pop_x`` (B, P, K_obs, d) are prediction tokens
-        run on the block states (``pop_on="blocks"``: P = T + 1 states S_0..S_T) or on
-        the final state only (``"last"``: P = 1), at ``pop_positions`` (P, K_obs)."""
-        q, k, v = self._qkv(x, positions)
+    def forward(self, x, rot, state=None, chunk: int | None = None, tokens_per_block: int | None = None,
+                pop_x=None, pop_rot=None, pop_on: Literal["blocks", "last"] = "blocks", recurrent: bool = False):
+        """x: (B, N, d) real tokens, ``rot`` their rotary tables. Returns (out, final
+        state, pop_out). ``pop_x`` (B, P, K_obs, d) are prediction tokens run on the
+        block states (``pop_on="blocks"``: P = T + 1 states S_0..S_T) or on the final
+        state only (``"last"``: P = 1), with rotary tables ``pop_rot`` (P, 1, K_obs, dh)."""
+        q, k, v = self._qkv(x, rot)
         if recurrent:
             o, final = retention_recurrent(q, k, v, self.log_eta, state)
         else:
@@ -224,7 +240,7 @@ class MultiScaleRetention(nn.Module):
                 states = block_states(k, v, self.log_eta, tokens_per_block, state)
             else:
                 states = final[:, :, None]
-            qp, kp, vp = self._qkv(pop_x, pop_positions[:, None])  # (B, P, H, Ko, dh)
+            qp, kp, vp = self._qkv(pop_x, pop_rot)  # (B, P, H, Ko, dh)
             qp, kp, vp = (t.transpose(1, 2) for t in (qp, kp, vp))  # (B, H, P, Ko, dh)
             op = retention_on_states(qp, kp, vp, self.log_eta, states).transpose(1, 2)  # (B, P, H, Ko, dh)
             pop_out = self._finish(pop_x, op)
@@ -244,9 +260,8 @@ class RetNetLayer(nn.Module):
     def _ffn(self, x):
         return x + self.dropout(self.ffn(self.ln2(x)))
 
-    def forward(self, x, positions, state, pop_x=None, **kw):
-        r, final, pop_r = self.retention(self.ln1(x), positions, state,
-                                         pop_x=None if pop_x is None else self.ln1(pop_x), **kw)
+    def forward(self, x, rot, state, pop_x=None, **kw):
+        r, final, pop_r = self.retention(self.ln1(x), rot, state, pop_x=None if pop_x is None else self.ln1(pop_x), **kw)
         x = self._ffn(x + self.dropout(r))
         pop = None if pop_x is None else self._ffn(pop_x + self.dropout(pop_r))
         return x, final, pop
@@ -286,8 +301,9 @@ class RetNet(nn.Module):
         must end a block."""
         b, n, _ = x.shape
         K = self.tokens_per_block
-        positions = torch.arange(start, start + n, device=x.device)
-        pop_x = pop_positions = None
+        dh = self.cfg.d_model // self.cfg.num_heads
+        rot = rotary_tables(torch.arange(start, start + n, device=x.device), dh, x.dtype)
+        pop_x = pop_rot = None
         if pop != "none":
             if (start + n) % K:
                 raise ValueError(f"POP needs whole blocks: tokens {start}..{start + n} do not end a {K}-token block")
@@ -298,13 +314,21 @@ class RetNet(nn.Module):
                 block_ids = torch.arange(first_block, first_block + n // K + 1, device=x.device)
             else:
                 block_ids = torch.tensor([(start + n) // K], device=x.device)
+            # prediction tokens for block t sit where the real tokens of block t do
             pop_positions = block_ids[:, None] * K + torch.arange(self.obs_tokens, device=x.device)
+            pop_rot = rotary_tables(pop_positions[:, None], dh, x.dtype)  # (P, 1, K_obs, dh)
             pop_x = self.prediction_tokens.expand(b, block_ids.numel(), -1, -1)
-        chunk = chunk_tokens or self.cfg.chunk_blocks * K
+        kw = dict(chunk=chunk_tokens or self.cfg.chunk_blocks * K, tokens_per_block=K,
+                  pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent, pop_rot=pop_rot)
+        checkpoint = self.cfg.activation_checkpointing and self.training and torch.is_grad_enabled()
         new_states = []
         for i, layer in enumerate(self.layers):
-            x, s, pop_x = layer(x, positions, None if states is None else states[i], pop_x=pop_x,
-                                pop_positions=pop_positions, chunk=chunk, tokens_per_block=K,
-                                pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent)
+            state = None if states is None else states[i]
+            if checkpoint:
+                x, s, pop_x = torch.utils.checkpoint.checkpoint(
+                    lambda x_, p_, layer=layer, state=state: layer(x_, rot, state, pop_x=p_, **kw),
+                    x, pop_x, use_reentrant=False)
+            else:
+                x, s, pop_x = layer(x, rot, state, pop_x=pop_x, **kw)
             new_states.append(s)
         return RetNetOutput(self.ln_f(x), None if pop_x is None else self.ln_f(pop_x), new_states)

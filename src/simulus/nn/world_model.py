@@ -31,6 +31,8 @@ class WorldModelConfig:
     # Real blocks the model is primed with before imagination; the observation
     # loss skips the first ``context`` blocks of a training segment.
     context: int = 2
+    # Length of a training segment, in blocks.
+    segment_blocks: int = 10
 
 
 @dataclass

@@ -1,0 +1,94 @@
+"""Time one world-model training step (forward, backward, AdamW) at paper size.
+
+    python benchmarks/wm_step.py                       # Atari: 10 layers, d=256, batch 32 x 10 blocks x 65 tokens
+    python benchmarks/wm_step.py --benchmark dmc       # walker-run: batch 16, 20 blocks of 24 + 6 tokens
+    python benchmarks/wm_step.py --benchmark craftax   # batch 8, 20 blocks of 148 tokens, 5 layers
+
+Prints readable lines, then as the LAST line one JSON object with
+``fp32_s_per_step``, ``bf16_s_per_step`` and ``peak_rss_gb``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+
+import torch
+
+from simulus.nn.retnet import RetNetConfig
+from simulus.nn.world_model import TokenLayout, WorldModel, WorldModelConfig
+
+PRESETS = {
+    # layout kwargs, retnet kwargs, batch, blocks
+    "atari": (dict(obs_tokens={"image": 64}, obs_vocab={"image": (512,)}, action_tokens=1, action_vocab=6),
+              dict(d_model=256, num_layers=10, num_heads=4, decay_blocks=(4, 16)), 32, 10),
+    "dmc": (dict(obs_tokens={"vector": 24}, obs_vocab={"vector": (125,)}, action_tokens=6, action_vocab=6 * 51),
+            dict(d_model=192, num_layers=10, num_heads=3, decay_blocks=(2, 2)), 16, 20),
+    "craftax": (dict(obs_tokens={"vector": 47, "categorical": 1, "grid": 99},
+                     obs_vocab={"vector": (125,), "categorical": (4,), "grid": (37, 5, 40, 20)},
+                     action_tokens=1, action_vocab=43),
+                dict(d_model=256, num_layers=5, num_heads=4, decay_blocks=(8, 40)), 8, 20),
+}
+
+
+def make_batch(layout: TokenLayout, batch: int, blocks: int, d: int):
+    obs = {}
+    for kind, n in layout.obs_tokens.items():
+        vocab = layout.obs_vocab[kind]
+        if kind == "grid":
+            obs[kind] = torch.stack([torch.randint(0, v, (batch, blocks, n)) for v in vocab], -1)
+        else:
+            obs[kind] = torch.randint(0, vocab[0], (batch, blocks, n))
+    acts = torch.randint(0, layout.action_vocab, (batch, blocks, layout.action_tokens))
+    codebook = torch.randn(512, d) if "image" in layout.obs_tokens else None
+    return obs, acts, torch.randn(batch, blocks), torch.zeros(batch, blocks), torch.ones(batch, blocks), codebook
+
+
+def time_steps(model, opt, batch, steps: int, bf16: bool) -> float:
+    times = []
+    for i in range(steps + 1):
+        t0 = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = model(*batch)
+        opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        opt.step()
+        if i:  # the first step warms up
+            times.append(time.perf_counter() - t0)
+    return sum(times) / len(times)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--benchmark", choices=sorted(PRESETS), default="atari")
+    p.add_argument("--steps", type=int, default=2)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--chunk-blocks", type=int, default=5)
+    p.add_argument("--batch", type=int, default=0, help="override the preset batch size")
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    layout_kw, net_kw, batch, blocks = PRESETS[args.benchmark]
+    batch = args.batch or batch
+    layout = TokenLayout(**layout_kw)
+    model = WorldModel(layout, WorldModelConfig(retnet=RetNetConfig(chunk_blocks=args.chunk_blocks, **net_kw)))
+    n_params = sum(p.numel() for p in model.parameters())
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-4)
+    data = make_batch(layout, batch, blocks, net_kw["d_model"])
+    tokens = layout.tokens_per_block
+    print(f"{args.benchmark}: {n_params:,} parameters, batch {batch} x {blocks} blocks x {tokens} tokens, "
+          f"{torch.get_num_threads()} threads, chunk {args.chunk_blocks} blocks")
+    fp32 = time_steps(model, opt, data, args.steps, bf16=False)
+    print(f"fp32: {fp32:.2f} s/step")
+    bf16 = time_steps(model, opt, data, args.steps, bf16=True)
+    print(f"bf16 autocast: {bf16:.2f} s/step")
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    print(json.dumps({"benchmark": args.benchmark, "parameters": n_params, "batch": batch, "blocks": blocks,
+                      "tokens_per_block": tokens, "threads": torch.get_num_threads(), "chunk_blocks": args.chunk_blocks,
+                      "fp32_s_per_step": round(fp32, 3), "bf16_s_per_step": round(bf16, 3), "peak_rss_gb": round(rss, 3)}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,186 @@
+"""SimulusAgent: the LightningModule that owns the tokenizer, world-model and
+controller modules and runs the phase schedule (ARCHITECTURE.md).
+
+One Lightning epoch is one Simulus epoch:
+
+1. ``on_train_epoch_start`` asks the schedule for the epoch's plan and collects
+   the epoch's real steps with the current policy;
+2. the ReplayDataModule then yields the plan's phase-tagged batches in order
+   (tokenizer, world model, controller) and :meth:`training_step` sends each to
+   its module, with manual optimisation: one optimiser per module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+
+from .modules.controller import ControllerModule, ImaginationConfig
+from .modules.optim import OptimConfig
+from .modules.tokenizer import TokenizerModule
+from .modules.world_model import WorldModelModule
+from .nn.controller import ControllerConfig
+from .nn.factory import build_networks
+from .nn.tokenizers.multimodal import TokenizerConfig
+from .nn.world_model import WorldModelConfig
+from .schedule import EpochPlan, Schedule
+
+
+@dataclass
+class OptimizersConfig:
+    """AdamW settings per module (SPEC 1)."""
+
+    tokenizer: OptimConfig = field(default_factory=lambda: OptimConfig(1e-4, 0.01, (0.9, 0.999), 10.0))
+    world_model: OptimConfig = field(default_factory=lambda: OptimConfig(2e-4, 0.05, (0.9, 0.999), 3.0, True))
+    controller: OptimConfig = field(default_factory=lambda: OptimConfig(2e-4, 0.01, (0.9, 0.999), 3.0))
+
+
+class ActingPolicy:
+    """The controller acting in a real environment: tokens in, an action out.
+
+    Keeps the LSTM state of one environment (observation step, then the chosen
+    action fed back as its own step, as in burn-in and imagination)."""
+
+    def __init__(self, agent: "SimulusAgent", temperature: float = 1.0, epsilon: float = 0.0, seed: int = 0):
+        self.agent = agent
+        self.temperature = temperature
+        self.epsilon = epsilon
+        self.rng = np.random.default_rng(seed)
+        self.state = None
+
+    def reset(self) -> None:
+        self.state = None
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray]):
+        agent = self.agent
+        ctrl = agent.controller.net
+        device = agent.device
+        if self.state is None:
+            self.state = ctrl.initial_state(1, device)
+        batch = {k: torch.as_tensor(np.asarray(v)[None], device=device) for k, v in obs.items()}
+        tokens = agent.tokenizer.net.encode(batch)
+        self.state = ctrl.observe(self.state, tokens, agent.tokenizer.net.codebook())
+        index = ctrl.distribution(ctrl.policy_logits(self.state), self.temperature).sample()
+        if self.epsilon and self.rng.random() < self.epsilon:
+            spec = ctrl.action_spec
+            shape = (1, spec.n) if ctrl.continuous else (1,)
+            high = ctrl.cfg.continuous_levels if ctrl.continuous else spec.n
+            index = torch.as_tensor(self.rng.integers(0, high, shape), device=device)
+        action = ctrl.index_to_action(index)
+        self.state = ctrl.feed_action(self.state, action)
+        action = action[0].cpu().numpy()
+        return action.astype(np.float32) if ctrl.continuous else int(action)
+
+
+class SimulusAgent(pl.LightningModule):
+    """The whole agent. Networks are built in :meth:`setup`, from the
+    environment's observation and action specs (the DataModule's)."""
+
+    PHASES = ("tokenizer", "world_model", "controller")
+
+    def __init__(self, schedule: Schedule | None = None, tokenizer: TokenizerConfig | None = None,
+                 world_model: WorldModelConfig | None = None, controller: ControllerConfig | None = None,
+                 imagination: ImaginationConfig | None = None, optim: OptimizersConfig | None = None):
+        super().__init__()
+        self.save_hyperparameters()
+        self.schedule = schedule or Schedule()
+        self.tokenizer_cfg = tokenizer or TokenizerConfig()
+        self.world_model_cfg = world_model or WorldModelConfig()
+        self.controller_cfg = controller or ControllerConfig()
+        self.imagination = imagination or ImaginationConfig()
+        self.optim_cfg = optim or OptimizersConfig()
+        self.automatic_optimization = False
+        self.current_phase = "setup"
+        self._built = False
+
+    # ------------------------------------------------------------------ build
+    @property
+    def datamodule(self):
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is None:
+            raise RuntimeError("SimulusAgent needs a ReplayDataModule (trainer.fit(agent, datamodule=...))")
+        return dm
+
+    def build(self, obs_spec, action_spec) -> None:
+        """Create the networks and their modules for these specs (idempotent)."""
+        if self._built:
+            return
+        nets = build_networks(obs_spec, action_spec, self.tokenizer_cfg, self.world_model_cfg, self.controller_cfg)
+        self.action_tokenizer = nets.action_tokenizer
+        self.tokenizer = TokenizerModule(nets.tokenizer, self.optim_cfg.tokenizer)
+        self.world_model = WorldModelModule(nets.world_model, self.optim_cfg.world_model, nets.tokenizer,
+                                            nets.action_tokenizer)
+        self.controller = ControllerModule(nets.controller, self.optim_cfg.controller, self.imagination,
+                                           nets.tokenizer, nets.world_model, nets.action_tokenizer)
+        self._built = True
+
+    def setup(self, stage: str) -> None:
+        dm = self.datamodule
+        dm.setup(stage)
+        self.build(dm.obs_spec, dm.action_spec)
+        if stage == "fit":
+            self.schedule.validate(self.trainer.max_epochs, self.tokenizer.net.trainable)
+
+    @property
+    def active_phases(self) -> tuple[str, ...]:
+        return tuple(p for p in self.PHASES if p != "tokenizer" or self.tokenizer.net.trainable)
+
+    def configure_optimizers(self):
+        return [getattr(self, p).configure_optimizers() for p in self.active_phases]
+
+    def segment_lengths(self) -> dict[str, int]:
+        ctx = self.world_model_cfg.context
+        return {"world_model": self.world_model_cfg.segment_blocks, "controller": self.imagination.burn_in + ctx,
+                "context": ctx}
+
+    def policy(self, temperature: float | None = None, epsilon: float | None = None, seed: int = 0) -> ActingPolicy:
+        dm = self.datamodule
+        return ActingPolicy(self, dm.temperature if temperature is None else temperature,
+                            dm.epsilon if epsilon is None else epsilon, seed)
+
+    # ------------------------------------------------------------ the schedule
+    def epoch_plan(self) -> EpochPlan:
+        return self.schedule.plan(self.current_epoch, self.tokenizer.net.trainable)
+
+    def on_train_epoch_start(self) -> None:
+        """collect -> (then the datamodule yields) tokenizer -> world model -> controller."""
+        plan = self.epoch_plan()
+        dm = self.datamodule
+        if plan.collect_steps:
+            self.current_phase = "collect"
+            if not hasattr(self, "_acting"):
+                self._acting = self.policy(seed=dm.seed + dm.rank)
+            finished = dm.collect(self._acting, plan.collect_steps)
+            if finished:
+                self.log("train/episode_return", float(np.mean([r for r, _ in finished])), on_epoch=True)
+                self.log("train/episode_length", float(np.mean([n for _, n in finished])), on_epoch=True)
+        self.log("env_steps", float(dm.env_steps), on_epoch=True, prog_bar=True)
+        self.log("buffer_size", float(len(dm.buffer)), on_epoch=True)
+        dm.start_epoch(plan, self.segment_lengths())
+        self._plan = plan
+
+    def training_step(self, batch: dict, batch_idx: int) -> None:
+        phase = batch["phase"]
+        self.current_phase = phase
+        module = getattr(self, phase)
+        if phase == "controller":
+            out, _ = module.compute_loss(batch, critic_only=self._plan.critic_only)
+        else:
+            out = module.compute_loss(batch)
+        opt = self.optimizers()[self.active_phases.index(phase)]
+        opt.zero_grad(set_to_none=True)
+        self.manual_backward(out.loss)
+        self.clip_gradients(opt, gradient_clip_val=module.optim.grad_clip, gradient_clip_algorithm="norm")
+        opt.step()
+        if phase == "world_model":
+            self.datamodule.buffer.update_priorities(batch["indices"], out.per_sample_loss)
+            out.logs["priority_mean"] = torch.as_tensor(self.datamodule.buffer.data["priority"][: len(self.datamodule.buffer)].mean())
+        self.log(f"{phase}/loss", out.loss.detach(), on_step=False, on_epoch=True, batch_size=1)
+        self.log_dict({f"{phase}/{k}": v for k, v in out.logs.items()}, on_step=False, on_epoch=True, batch_size=1)
+
+    def on_train_epoch_end(self) -> None:
+        self.current_phase = "done"

@@ -1,0 +1,78 @@
+"""``simulus``: the command line.
+
+    simulus fit --config configs/atari.yaml --data.env.id Breakout --seed_everything 1
+    simulus fit --config configs/atari.yaml --data.env.id Breakout --ckpt_path last    # resume
+    simulus test --config configs/atari.yaml --ckpt_path path/to.ckpt                  # final evaluation
+    simulus report runs/ --benchmark atari                                             # rliable tables + plots
+
+``fit``/``validate``/``test`` are LightningCLI subcommands (``--print_config``
+reproduces a run's config). A run writes to ``trainer.default_root_dir``
+(default ``runs/<benchmark>/<env id>/seed_<seed>``): TensorBoard logs, the
+config, and ``checkpoints/last.ckpt``, which ``--ckpt_path last`` resumes.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
+from lightning.pytorch.cli import LightningCLI
+
+from .agent import SimulusAgent
+from .data.datamodule import ReplayDataModule
+from .envs.registry import benchmark_of
+
+
+class PhaseProgressBar(TQDMProgressBar):
+    """Shows the current phase and the environment-step count."""
+
+    def get_metrics(self, trainer, pl_module):
+        metrics = super().get_metrics(trainer, pl_module)
+        metrics.pop("v_num", None)
+        metrics["phase"] = getattr(pl_module, "current_phase", "")
+        dm = getattr(trainer, "datamodule", None)
+        if dm is not None:
+            metrics["env_steps"] = dm.env_steps
+        return metrics
+
+
+def default_run_dir(env_id: str, seed) -> str:
+    return os.path.join("runs", benchmark_of(env_id), env_id, f"seed_{seed}")
+
+
+class SimulusCLI(LightningCLI):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("save_config_kwargs", {"overwrite": True})
+        kwargs.setdefault("seed_everything_default", 0)
+        defaults = kwargs.setdefault("trainer_defaults", {})
+        defaults.setdefault("callbacks", [ModelCheckpoint(save_last=True, save_top_k=0, every_n_epochs=1),
+                                          PhaseProgressBar()])
+        defaults.setdefault("num_sanity_val_steps", 0)
+        super().__init__(SimulusAgent, ReplayDataModule, *args, **kwargs)
+
+    def add_arguments_to_parser(self, parser) -> None:
+        parser.link_arguments("seed_everything", "data.seed")
+
+    def before_instantiate_classes(self) -> None:
+        """Give every run a stable directory so that ``--ckpt_path last`` finds its checkpoint."""
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        trainer = cfg["trainer"]
+        if trainer.get("default_root_dir") in (None, "", "."):
+            trainer["default_root_dir"] = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
+        if trainer.get("logger") in (None, True):
+            trainer["logger"] = {"class_path": "lightning.pytorch.loggers.TensorBoardLogger",
+                                 "init_args": {"save_dir": trainer["default_root_dir"], "name": "", "version": ""}}
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "report":
+        from .evaluation.report import main as report_main
+
+        raise SystemExit(report_main(argv[1:]))
+    SimulusCLI(args=argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,202 @@
+"""The online replay buffer (SPEC 5).
+
+Steps are stored contiguously, episode after episode: per modality observations
+(images as uint8), the action taken, the reward and ``terminated`` flag that
+followed it, and the episode each step belongs to. Three samplers:
+
+* :meth:`ReplayBuffer.sample_frames` - single observations, uniform (tokenizer);
+* :meth:`ReplayBuffer.sample_segments` - ``T`` steps from a start index, padded
+  (mask 0) after the episode's end (world model). Starts are drawn from the
+  prioritized mixture of SPEC 5 or uniformly;
+* :meth:`ReplayBuffer.sample_burn_in` - ``L`` steps ending at an index, padded
+  (mask 0) before the episode's start (controller burn-in + context).
+
+Priorities hold one loss per segment start; new entries get ``initial_priority``
+and :meth:`update_priorities` writes losses back to the indices a batch was
+sampled from (the batch carries them), never to "the last batch".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..spec import ActionSpec, ObsSpec
+
+_DTYPES = {"image": np.uint8, "vector": np.float32, "categorical": np.int64, "grid": np.int64}
+
+
+@dataclass
+class PriorityConfig:
+    """Prioritized world-model replay (SPEC 5). ``enabled: false`` is the ablation."""
+
+    enabled: bool = True
+    alpha: float = 0.3  # fraction of a batch drawn from softmax(losses)
+    initial: float = 10.0  # priority of new entries
+
+
+class ReplayBuffer:
+    def __init__(self, obs_spec: ObsSpec, action_spec: ActionSpec, priority: PriorityConfig | None = None,
+                 capacity: int = 1024, seed: int = 0):
+        self.obs_spec = obs_spec
+        self.action_spec = action_spec
+        self.priority = priority or PriorityConfig()
+        self.size = 0
+        self.num_episodes = 0
+        self._open_episode = False
+        self.generator = torch.Generator().manual_seed(seed)
+        self._alloc(max(capacity, 1))
+
+    # ----------------------------------------------------------------- storage
+    def _fields(self, n: int) -> dict[str, np.ndarray]:
+        act_shape = (self.action_spec.n,) if self.action_spec.kind == "continuous" else ()
+        act_dtype = np.float32 if self.action_spec.kind == "continuous" else np.int64
+        out = {f"obs/{m.kind}": np.zeros((n, *m.array_shape), _DTYPES[m.kind]) for m in self.obs_spec.modalities}
+        out.update(action=np.zeros((n, *act_shape), act_dtype), reward=np.zeros(n, np.float32),
+                   terminated=np.zeros(n, bool), episode_start=np.zeros(n, np.int64),
+                   episode_end=np.full(n, -1, np.int64), priority=np.zeros(n, np.float32))
+        return out
+
+    def _alloc(self, capacity: int) -> None:
+        new = self._fields(capacity)
+        if hasattr(self, "data"):
+            for k, v in self.data.items():
+                new[k][: self.size] = v[: self.size]
+        self.data = new
+        self.capacity = capacity
+
+    def add(self, obs: dict[str, np.ndarray], action, reward: float, terminated: bool, truncated: bool) -> int:
+        """Store one step: the observation, the action taken in it, and what followed."""
+        if self.size == self.capacity:
+            self._alloc(2 * self.capacity)
+        i = self.size
+        if not self._open_episode:
+            self._start = i
+            self._open_episode = True
+        for m in self.obs_spec.kinds:
+            self.data[f"obs/{m}"][i] = obs[m]
+        d = self.data
+        d["action"][i] = action
+        d["reward"][i] = reward
+        d["terminated"][i] = terminated
+        d["episode_start"][i] = self._start
+        d["priority"][i] = self.priority.initial
+        self.size += 1
+        if terminated or truncated:
+            d["episode_end"][self._start: self.size] = i
+            self._open_episode = False
+            self.num_episodes += 1
+        return i
+
+    def end_episode(self) -> None:
+        """Close the open episode (e.g. when collection stops mid-episode for good)."""
+        if self._open_episode:
+            self.data["episode_end"][self._start: self.size] = self.size - 1
+            self._open_episode = False
+            self.num_episodes += 1
+
+    def __len__(self) -> int:
+        return self.size
+
+    def _episode_end(self, idx: np.ndarray) -> np.ndarray:
+        end = self.data["episode_end"][idx]
+        return np.where(end < 0, self.size - 1, end)
+
+    def _gather(self, idx: np.ndarray, mask: np.ndarray) -> dict[str, torch.Tensor]:
+        d = self.data
+        out = {"obs": {m: torch.from_numpy(d[f"obs/{m}"][idx]) for m in self.obs_spec.kinds}}
+        out["actions"] = torch.from_numpy(d["action"][idx])
+        out["rewards"] = torch.from_numpy(d["reward"][idx] * mask)
+        out["terminated"] = torch.from_numpy(d["terminated"][idx] & mask.astype(bool))
+        out["mask"] = torch.from_numpy(mask.astype(np.float32))
+        return out
+
+    # ---------------------------------------------------------------- samplers
+    def _randint(self, high: int, n: int) -> np.ndarray:
+        return torch.randint(0, high, (n,), generator=self.generator).numpy()
+
+    def _require(self, n: int) -> None:
+        if self.size == 0:
+            raise RuntimeError("the replay buffer is empty: collect steps before sampling")
+
+    def sample_frames(self, n: int) -> dict[str, torch.Tensor]:
+        self._require(n)
+        idx = self._randint(self.size, n)
+        return {m: torch.from_numpy(self.data[f"obs/{m}"][idx]) for m in self.obs_spec.kinds}
+
+    def sample_starts(self, n: int, prioritized: bool | None = None) -> np.ndarray:
+        """Segment starts: ``alpha * n`` from softmax(priorities) without replacement,
+        the rest uniform, shuffled (SPEC 5); uniform when prioritization is off."""
+        self._require(n)
+        prioritized = self.priority.enabled if prioritized is None else prioritized
+        n_prio = min(int(round(self.priority.alpha * n)), self.size) if prioritized else 0
+        parts = []
+        if n_prio:
+            probs = torch.softmax(torch.from_numpy(self.data["priority"][: self.size]).double(), 0)
+            parts.append(torch.multinomial(probs, n_prio, replacement=False, generator=self.generator).numpy())
+        parts.append(self._randint(self.size, n - n_prio))
+        idx = np.concatenate(parts)
+        return idx[torch.randperm(n, generator=self.generator).numpy()]
+
+    def sample_segments(self, n: int, length: int, prioritized: bool | None = None) -> dict[str, torch.Tensor]:
+        starts = self.sample_starts(n, prioritized)
+        idx = starts[:, None] + np.arange(length)
+        end = self._episode_end(starts)[:, None]
+        mask = idx <= end
+        batch = self._gather(np.minimum(idx, end), mask)
+        batch["indices"] = torch.from_numpy(starts)
+        return batch
+
+    def sample_burn_in(self, n: int, length: int, context: int) -> dict[str, torch.Tensor]:
+        """``length`` steps ending at a uniformly drawn index that has at least
+        ``context - 1`` earlier steps in its episode; earlier steps outside the
+        episode are padding (mask 0)."""
+        self._require(n)
+        valid = np.nonzero(np.arange(self.size) - self.data["episode_start"][: self.size] >= context - 1)[0]
+        if valid.size == 0:
+            raise RuntimeError(f"no stored episode has the {context} steps an imagination context needs")
+        ends = valid[self._randint(valid.size, n)]
+        idx = ends[:, None] - np.arange(length)[::-1]
+        start = self.data["episode_start"][ends][:, None]
+        mask = idx >= start
+        return self._gather(np.maximum(idx, start), mask)
+
+    def update_priorities(self, indices: torch.Tensor | np.ndarray, losses: torch.Tensor | np.ndarray) -> None:
+        idx = np.asarray(indices.cpu() if torch.is_tensor(indices) else indices, np.int64)
+        val = np.asarray(losses.detach().float().cpu() if torch.is_tensor(losses) else losses, np.float32)
+        self.data["priority"][idx] = val
+
+    # ------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        return {
+            "size": self.size,
+            "num_episodes": self.num_episodes,
+            "open_episode": self._open_episode,
+            "start": getattr(self, "_start", 0),
+            "generator": self.generator.get_state(),
+            "data": {k: torch.from_numpy(v[: self.size].copy()) for k, v in self.data.items()},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        try:
+            size = int(state["size"])
+            data = state["data"]
+            expected = self._fields(0)
+            if set(data) != set(expected):
+                raise ValueError(f"fields {sorted(data)} != {sorted(expected)}")
+            for k, v in data.items():
+                if tuple(v.shape[1:]) != expected[k].shape[1:] or v.shape[0] != size:
+                    raise ValueError(f"field {k!r} has shape {tuple(v.shape)}")
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"replay buffer state does not match this environment's spaces: {e}") from e
+        self.size = 0
+        self._alloc(max(size, 1))
+        for k, v in data.items():
+            self.data[k][:size] = v.numpy()
+        self.size = size
+        self.num_episodes = int(state["num_episodes"])
+        self._open_episode = bool(state["open_episode"])
+        self._start = int(state["start"])
+        self.generator.set_state(state["generator"])

@@ -1,0 +1,167 @@
+"""ReplayDataModule: the environment, the collector and the replay buffer, and
+the per-epoch iterator of phase-tagged batches that Lightning trains on."""
+
+from __future__ import annotations
+
+from typing import Iterator, Protocol
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset
+
+from ..envs.registry import EnvConfig, benchmark_of, env_specs, make_env
+from ..schedule import EpochPlan
+from .buffer import PriorityConfig, ReplayBuffer
+
+
+class Policy(Protocol):
+    def reset(self) -> None: ...
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray | int: ...
+
+
+class Collector:
+    """Steps one training environment with a policy and stores every step."""
+
+    def __init__(self, env, buffer: ReplayBuffer, seed: int):
+        self.env = env
+        self.buffer = buffer
+        self.seed = seed
+        self._obs = None
+        self._return = 0.0
+        self._length = 0
+        self._resets = 0
+
+    def _reset(self, policy: Policy) -> None:
+        self._obs, _ = self.env.reset(seed=self.seed + self._resets if self._resets == 0 else None)
+        self._resets += 1
+        self._return, self._length = 0.0, 0
+        policy.reset()
+
+    def collect(self, policy: Policy, steps: int) -> list[tuple[float, int]]:
+        """Run ``steps`` environment steps; returns (return, length) of finished episodes."""
+        finished = []
+        for _ in range(steps):
+            if self._obs is None:
+                self._reset(policy)
+            action = policy.act(self._obs)
+            next_obs, reward, terminated, truncated, info = self.env.step(action)
+            self.buffer.add(self._obs, action, float(reward), bool(terminated), bool(truncated))
+            self._return += float(info.get("raw_reward", reward))
+            self._length += 1
+            if terminated or truncated:
+                finished.append((self._return, self._length))
+                self._obs = None
+            else:
+                self._obs = next_obs
+        return finished
+
+
+class PhaseBatches(IterableDataset):
+    """One epoch of batches: the current plan's phases in order, each batch tagged
+    with its phase. Sampling happens lazily, as Lightning asks for batches."""
+
+    def __init__(self, dm: "ReplayDataModule"):
+        self.dm = dm
+
+    def __iter__(self) -> Iterator[dict]:
+        plan, lengths = self.dm.plan, self.dm.segment_lengths
+        if plan is None:
+            return
+        for phase, steps, batch_size in plan.phases:
+            for _ in range(steps):
+                yield self.dm.sample(phase, batch_size, lengths)
+
+    def __len__(self) -> int:
+        return 0 if self.dm.plan is None else self.dm.plan.num_batches
+
+
+class ReplayDataModule(pl.LightningDataModule):
+    """Owns the training environment, the collector and the replay buffer.
+
+    Args:
+      env: which environment (``--data.env.id Breakout``).
+      priority: prioritized world-model replay (SPEC 5).
+      epsilon: probability of a uniformly random action while collecting.
+      temperature: action-sampling temperature while collecting.
+      seed: environment and sampler seed (rank ``r`` uses ``seed + r``).
+    """
+
+    def __init__(self, env: EnvConfig | None = None, priority: PriorityConfig | None = None, epsilon: float = 0.01,
+                 temperature: float = 1.0, seed: int = 0):
+        super().__init__()
+        self.env_cfg = env or EnvConfig()
+        self.priority = priority or PriorityConfig()
+        self.epsilon = epsilon
+        self.temperature = temperature
+        self.seed = seed
+        self.env = None
+        self.buffer: ReplayBuffer | None = None
+        self.plan: EpochPlan | None = None
+        self.segment_lengths: dict[str, int] = {}
+        self.env_steps = 0
+        self.episodes = 0
+
+    @property
+    def benchmark(self) -> str:
+        return benchmark_of(self.env_cfg.id)
+
+    @property
+    def rank(self) -> int:
+        return self.trainer.global_rank if self.trainer is not None else 0
+
+    @property
+    def world_size(self) -> int:
+        return self.trainer.world_size if self.trainer is not None else 1
+
+    def make_env(self, train: bool = True, seed: int | None = None):
+        return make_env(self.env_cfg, train=train, seed=seed)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.env is not None:
+            return
+        seed = self.seed + self.rank
+        self.env = self.make_env(train=True, seed=seed)
+        self.obs_spec, self.action_spec = env_specs(self.env)
+        self.buffer = ReplayBuffer(self.obs_spec, self.action_spec, self.priority, capacity=4096, seed=seed)
+        self.collector = Collector(self.env, self.buffer, seed)
+
+    def teardown(self, stage: str | None = None) -> None:
+        if self.env is not None:
+            self.env.close()
+
+    # --------------------------------------------------------------- the loop
+    def collect(self, policy: Policy, steps: int) -> list[tuple[float, int]]:
+        finished = self.collector.collect(policy, steps)
+        self.env_steps += steps
+        self.episodes += len(finished)
+        return finished
+
+    def start_epoch(self, plan: EpochPlan, segment_lengths: dict[str, int]) -> None:
+        self.plan = plan
+        self.segment_lengths = dict(segment_lengths)
+
+    def sample(self, phase: str, batch_size: int, lengths: dict[str, int]) -> dict:
+        if phase == "tokenizer":
+            return {"phase": phase, "obs": self.buffer.sample_frames(batch_size)}
+        if phase == "world_model":
+            return {"phase": phase, **self.buffer.sample_segments(batch_size, lengths["world_model"])}
+        if phase == "controller":
+            return {"phase": phase, **self.buffer.sample_burn_in(batch_size, lengths["controller"], lengths["context"])}
+        raise ValueError(f"unknown phase {phase!r}")
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(PhaseBatches(self), batch_size=None, num_workers=0)
+
+    # ------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        return {"buffer": self.buffer.state_dict(), "env_steps": self.env_steps, "episodes": self.episodes}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.setup()
+        self.buffer.load_state_dict(state["buffer"])
+        # The environment cannot resume mid-episode: the stored open episode ends here.
+        self.buffer.end_episode()
+        self.env_steps = int(state["env_steps"])
+        self.episodes = int(state["episodes"])

@@ -1,0 +1,38 @@
+"""Optimiser settings shared by the three modules (SPEC 1)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    betas: tuple[float, float] = (0.9, 0.999)
+    grad_clip: float = 10.0
+    # World model: decay weight matrices only (no biases, norms, embeddings).
+    decay_matrices_only: bool = False
+
+
+_NO_DECAY = (nn.Embedding, nn.LayerNorm, nn.GroupNorm, nn.BatchNorm1d, nn.BatchNorm2d)
+
+
+def param_groups(module: nn.Module, cfg: OptimConfig) -> list[dict]:
+    if not cfg.decay_matrices_only:
+        return [{"params": [p for p in module.parameters() if p.requires_grad], "weight_decay": cfg.weight_decay}]
+    decay, no_decay = [], []
+    for mod in module.modules():
+        for name, p in mod.named_parameters(recurse=False):
+            if not p.requires_grad:
+                continue
+            is_matrix = isinstance(mod, (nn.Linear, nn.Conv1d, nn.Conv2d)) and name == "weight"
+            (decay if is_matrix and not isinstance(mod, _NO_DECAY) else no_decay).append(p)
+    return [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def make_optimizer(module: nn.Module, cfg: OptimConfig) -> torch.optim.Optimizer:
+    return torch.optim.AdamW(param_groups(module, cfg), lr=cfg.lr, betas=tuple(cfg.betas))

@@ -1,0 +1,28 @@
+"""TokenizerModule: trains the trainable tokenizers (the image VQ-VAE) on frames."""
+
+from __future__ import annotations
+
+import lightning.pytorch as pl
+
+from ..nn.tokenizers.base import TokenizerOutput
+from ..nn.tokenizers.multimodal import MultiModalTokenizer
+from .optim import OptimConfig, make_optimizer
+
+
+class TokenizerModule(pl.LightningModule):
+    def __init__(self, net: MultiModalTokenizer, optim: OptimConfig):
+        super().__init__()
+        self.net = net
+        self.optim = optim
+
+    def compute_loss(self, batch: dict) -> TokenizerOutput:
+        return self.net.loss(batch["obs"])
+
+    def training_step(self, batch: dict, batch_idx: int = 0):
+        """Standalone use (automatic optimisation) on batches of frames ``{"obs": ...}``."""
+        out = self.compute_loss(batch)
+        self.log_dict({f"tokenizer/{k}": v for k, v in out.logs.items()}, on_epoch=True, on_step=False)
+        return out.loss
+
+    def configure_optimizers(self):
+        return make_optimizer(self.net, self.optim)
