@@ -144,34 +144,37 @@ class SimulusAgent(pl.LightningModule):
 
     # ------------------------------------------------------------ the schedule
     def epoch_plan(self) -> EpochPlan:
+        """This epoch's plan: collect -> tokenizer -> world model -> controller (the
+        schedule's). The DataModule yields it as phase-tagged batches, in order, and
+        :meth:`training_step` runs each on its module."""
         return self.schedule.plan(self.current_epoch, self.tokenizer.net.trainable)
 
-    def on_train_epoch_start(self) -> None:
-        """collect -> (then the datamodule yields) tokenizer -> world model -> controller."""
-        plan = self.epoch_plan()
+    def collect(self, steps: int) -> None:
         dm = self.datamodule
-        if plan.collect_steps:
-            self.current_phase = "collect"
-            if not hasattr(self, "_acting"):
-                self._acting = self.policy(seed=dm.seed + dm.rank)
-            finished = dm.collect(self._acting, plan.collect_steps)
-            if finished:
-                self.log("train/episode_return", float(np.mean([r for r, _ in finished])), on_epoch=True)
-                self.log("train/episode_length", float(np.mean([n for _, n in finished])), on_epoch=True)
-        self.log("env_steps", float(dm.env_steps), on_epoch=True, prog_bar=True)
-        self.log("buffer_size", float(len(dm.buffer)), on_epoch=True)
-        dm.start_epoch(plan, self.segment_lengths())
-        self._plan = plan
+        if not hasattr(self, "_acting"):
+            self._acting = self.policy(seed=dm.seed + dm.rank)
+        finished = dm.collect(self._acting, steps)
+        if finished:
+            self.log("train/episode_return", float(np.mean([r for r, _ in finished])), on_step=False,
+                     on_epoch=True, batch_size=1)
+            self.log("train/episode_length", float(np.mean([n for _, n in finished])), on_step=False, on_epoch=True,
+                     batch_size=1)
+        self.log("env_steps", float(dm.env_steps), on_step=False, on_epoch=True, reduce_fx="max", batch_size=1)
+        self.log("buffer_size", float(len(dm.buffer)), on_step=False, on_epoch=True, reduce_fx="max", batch_size=1)
 
     def training_step(self, batch: dict, batch_idx: int) -> None:
         phase = batch["phase"]
         self.current_phase = phase
+        if phase == "collect":
+            self.collect(batch["steps"])
+            return
         module = getattr(self, phase)
         if phase == "controller":
-            out, _ = module.compute_loss(batch, critic_only=self._plan.critic_only)
+            out, _ = module.compute_loss(batch, critic_only=self.epoch_plan().critic_only)
         else:
             out = module.compute_loss(batch)
-        opt = self.optimizers()[self.active_phases.index(phase)]
+        opts = self.optimizers()
+        opt = (opts if isinstance(opts, list) else [opts])[self.active_phases.index(phase)]
         opt.zero_grad(set_to_none=True)
         self.manual_backward(out.loss)
         self.clip_gradients(opt, gradient_clip_val=module.optim.grad_clip, gradient_clip_algorithm="norm")

@@ -17,6 +17,7 @@ import os
 import sys
 
 from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
+from jsonargparse import Namespace
 from lightning.pytorch.cli import LightningCLI
 
 from .agent import SimulusAgent
@@ -46,8 +47,7 @@ class SimulusCLI(LightningCLI):
         kwargs.setdefault("save_config_kwargs", {"overwrite": True})
         kwargs.setdefault("seed_everything_default", 0)
         defaults = kwargs.setdefault("trainer_defaults", {})
-        defaults.setdefault("callbacks", [ModelCheckpoint(save_last=True, save_top_k=0, every_n_epochs=1),
-                                          PhaseProgressBar()])
+        defaults.setdefault("callbacks", [ModelCheckpoint(save_last=True, save_top_k=0, every_n_epochs=1)])
         defaults.setdefault("num_sanity_val_steps", 0)
         super().__init__(SimulusAgent, ReplayDataModule, *args, **kwargs)
 
@@ -60,6 +60,11 @@ class SimulusCLI(LightningCLI):
         trainer = cfg["trainer"]
         if trainer.get("default_root_dir") in (None, "", "."):
             trainer["default_root_dir"] = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
+        if trainer.get("enable_progress_bar") is not False:
+            callbacks = list(trainer.get("callbacks") or [])
+            if not any("ProgressBar" in str(getattr(c, "class_path", "")) for c in callbacks):
+                callbacks.append(Namespace(class_path="simulus.cli.PhaseProgressBar", init_args=Namespace()))
+            trainer["callbacks"] = callbacks
         if trainer.get("logger") in (None, True):
             trainer["logger"] = {"class_path": "lightning.pytorch.loggers.TensorBoardLogger",
                                  "init_args": {"save_dir": trainer["default_root_dir"], "name": "", "version": ""}}

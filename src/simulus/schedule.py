@@ -53,8 +53,8 @@ class Schedule:
         problems = []
         if self.env_steps_per_epoch < 1:
             problems.append("env_steps_per_epoch must be at least 1")
-        if not 1 <= self.collection_epochs <= max_epochs:
-            problems.append(f"collection_epochs ({self.collection_epochs}) must be in 1..max_epochs ({max_epochs})")
+        if self.collection_epochs < 1:
+            problems.append(f"collection_epochs ({self.collection_epochs}) must be at least 1")
         for name in self.PHASES:
             cfg: PhaseConfig = getattr(self, name)
             if name == "tokenizer" and not tokenizer_trainable:

@@ -59,22 +59,28 @@ class Collector:
 
 
 class PhaseBatches(IterableDataset):
-    """One epoch of batches: the current plan's phases in order, each batch tagged
-    with its phase. Sampling happens lazily, as Lightning asks for batches."""
+    """One epoch of phase tags, in the plan's order: ``collect`` first (while the
+    schedule collects), then each phase's steps.
+
+    The iterator yields only tags (``{"phase", "batch_size"}``): the DataModule
+    turns a tag into a sampled batch in :meth:`ReplayDataModule.on_before_batch_transfer`,
+    which Lightning calls right before the training step, after the previous step
+    has finished. So Lightning's one-batch prefetch never samples a batch before
+    the steps just collected are stored or before the previous world-model step
+    has written its priorities back."""
 
     def __init__(self, dm: "ReplayDataModule"):
         self.dm = dm
 
     def __iter__(self) -> Iterator[dict]:
-        plan, lengths = self.dm.plan, self.dm.segment_lengths
-        if plan is None:
-            return
+        # Lightning may start this iterator before on_train_epoch_start (it
+        # prefetches), so the plan comes from the model for the trainer's epoch.
+        plan = self.dm.start_epoch()
+        if plan.collect_steps:
+            yield {"phase": "collect", "steps": plan.collect_steps}
         for phase, steps, batch_size in plan.phases:
             for _ in range(steps):
-                yield self.dm.sample(phase, batch_size, lengths)
-
-    def __len__(self) -> int:
-        return 0 if self.dm.plan is None else self.dm.plan.num_batches
+                yield {"phase": phase, "batch_size": batch_size}
 
 
 class ReplayDataModule(pl.LightningDataModule):
@@ -138,9 +144,17 @@ class ReplayDataModule(pl.LightningDataModule):
         self.episodes += len(finished)
         return finished
 
-    def start_epoch(self, plan: EpochPlan, segment_lengths: dict[str, int]) -> None:
-        self.plan = plan
-        self.segment_lengths = dict(segment_lengths)
+    def start_epoch(self) -> EpochPlan:
+        """Ask the model (SimulusAgent) for this epoch's plan and segment lengths."""
+        model = self.trainer.lightning_module
+        self.plan = model.epoch_plan()
+        self.segment_lengths = dict(model.segment_lengths())
+        return self.plan
+
+    def on_before_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
+        if batch.get("phase") in ("tokenizer", "world_model", "controller") and "batch_size" in batch:
+            return self.sample(batch["phase"], batch["batch_size"], self.segment_lengths)
+        return batch
 
     def sample(self, phase: str, batch_size: int, lengths: dict[str, int]) -> dict:
         if phase == "tokenizer":

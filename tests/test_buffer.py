@@ -1,0 +1,122 @@
+"""SPEC 5: the replay buffer's samplers and prioritized replay."""
+
+import numpy as np
+import pytest
+import torch
+
+from simulus.data.buffer import PriorityConfig, ReplayBuffer
+from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
+
+SPEC = ObsSpec((ModalitySpec("vector", (2,)),))
+
+
+def _buffer(episodes=(5, 3, 7), priority=None, open_last=False):
+    buf = ReplayBuffer(SPEC, ActionSpec("discrete", 2), priority, capacity=2, seed=0)
+    t = 0
+    for e, n in enumerate(episodes):
+        for i in range(n):
+            last = i == n - 1 and not (open_last and e == len(episodes) - 1)
+            buf.add({"vector": np.array([t, e], np.float32)}, t % 2, float(t), last, False)
+            t += 1
+    return buf
+
+
+def test_segments_are_padded_after_the_episode_end():
+    buf = _buffer()
+    batch = buf.sample_segments(64, 4, prioritized=False)
+    for start, obs, mask in zip(batch["indices"], batch["obs"]["vector"], batch["mask"]):
+        ep = obs[0, 1]
+        valid = obs[:, 1] == ep
+        assert torch.equal(mask.bool(), valid & (torch.arange(4) < mask.sum()))
+        assert obs[0, 0] == start
+    assert batch["rewards"][batch["mask"] == 0].abs().sum() == 0
+
+
+def test_burn_in_segments_are_padded_before_the_episode_start():
+    buf = _buffer()
+    batch = buf.sample_burn_in(64, 5, context=2)
+    for obs, mask in zip(batch["obs"]["vector"], batch["mask"]):
+        assert mask[-2:].all()  # context steps are real
+        end, start = int(obs[-1, 0]), {0: 0, 1: 5, 2: 8}[int(obs[-1, 1])]
+        n_real = min(5, end - start + 1)
+        assert torch.equal(mask, (torch.arange(5) >= 5 - n_real).float())  # padding only at the start
+        real = obs[mask.bool(), 0]
+        assert torch.equal(real, torch.arange(real[0], real[0] + len(real), dtype=real.dtype))
+
+
+def test_spec5_new_entries_get_priority_10():
+    buf = _buffer()
+    assert np.all(buf.data["priority"][: len(buf)] == 10.0)
+
+
+def test_spec5_prioritized_frequencies_match_the_mixture():
+    n, batch, draws = 200, 10, 4000
+    buf = ReplayBuffer(SPEC, ActionSpec("discrete", 2), PriorityConfig(True, 0.3, 10.0), capacity=n, seed=1)
+    for t in range(n):
+        buf.add({"vector": np.zeros(2, np.float32)}, 0, 0.0, False, False)
+    losses = np.linspace(0, 4, n)
+    buf.update_priorities(np.arange(n), losses)
+    counts = np.zeros(n)
+    for _ in range(draws):
+        np.add.at(counts, buf.sample_starts(batch), 1)
+    soft = np.exp(losses) / np.exp(losses).sum()
+    expected = draws * (3 * soft + 7 / n)  # 3 prioritized draws (soft << 1/3 so no-replacement ~ softmax) + 7 uniform
+    # compare on 10 groups of 20 indices to average out multinomial noise
+    got, exp = counts.reshape(10, -1).sum(1), expected.reshape(10, -1).sum(1)
+    assert np.all(np.abs(got - exp) < 4 * np.sqrt(exp) + 5), (got, exp)
+    # the prioritized part really follows the losses: the highest-loss group is drawn most
+    assert got[-1] > 2 * got[0]
+
+
+def test_spec5_uniform_when_prioritization_is_off():
+    buf = ReplayBuffer(SPEC, ActionSpec("discrete", 2), PriorityConfig(False), capacity=100, seed=2)
+    for t in range(100):
+        buf.add({"vector": np.zeros(2, np.float32)}, 0, 0.0, False, False)
+    buf.update_priorities(np.arange(50), np.full(50, 100.0))
+    counts = np.bincount(np.concatenate([buf.sample_starts(10) for _ in range(2000)]), minlength=100)
+    assert abs(counts[:50].sum() - counts[50:].sum()) < 0.1 * counts.sum()
+
+
+def test_spec5_priority_update_touches_only_the_sampled_indices():
+    buf = _buffer()
+    before = buf.data["priority"][: len(buf)].copy()
+    batch = buf.sample_segments(4, 3)
+    idx = batch["indices"].numpy()
+    buf.update_priorities(batch["indices"], torch.arange(4, dtype=torch.float32) + 0.5)
+    after = buf.data["priority"][: len(buf)]
+    changed = np.nonzero(after != before)[0]
+    assert set(changed) == set(idx)
+    for i, v in zip(idx, np.arange(4) + 0.5):
+        assert after[i] in (np.arange(4) + 0.5)[idx == i]
+
+
+def test_spec5_updates_keyed_by_indices_survive_a_prefetched_batch():
+    """The reference wrote losses to the wrong samples when its loader prefetched the
+    next batch; here the loss goes back to the batch's own indices."""
+    buf = _buffer()
+    a = buf.sample_segments(4, 3)
+    b = buf.sample_segments(4, 3)  # prefetched before a's update
+    buf.update_priorities(a["indices"], torch.full((4,), 1.0))
+    assert np.all(buf.data["priority"][a["indices"].numpy()] == 1.0)
+    untouched = np.setdiff1d(b["indices"].numpy(), a["indices"].numpy())
+    assert np.all(buf.data["priority"][untouched] == 10.0)
+
+
+def test_state_dict_roundtrip_and_bad_state():
+    buf = _buffer(open_last=True)
+    state = buf.state_dict()
+    other = ReplayBuffer(SPEC, ActionSpec("discrete", 2))
+    other.load_state_dict(state)
+    assert len(other) == len(buf)
+    for k in buf.data:
+        assert np.array_equal(other.data[k][: len(buf)], buf.data[k][: len(buf)])
+    torch.testing.assert_close(other.sample_segments(8, 3)["obs"]["vector"], buf.sample_segments(8, 3)["obs"]["vector"])
+    wrong = ReplayBuffer(ObsSpec((ModalitySpec("vector", (3,)),)), ActionSpec("discrete", 2))
+    with pytest.raises(ValueError, match="does not match"):
+        wrong.load_state_dict(state)
+
+
+def test_empty_buffer_sampling_is_a_clear_error():
+    buf = ReplayBuffer(SPEC, ActionSpec("discrete", 2))
+    with pytest.raises(RuntimeError, match="empty"):
+        buf.sample_frames(2)

@@ -1,0 +1,77 @@
+"""`simulus fit` through the CLI class on tiny configs (issue: the Lightning framework)."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from simulus.cli import SimulusCLI
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = str(ROOT / "configs" / "tiny.yaml")
+
+
+def fit(tmp_path, *extra, run="run"):
+    args = ["fit", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / run), *extra]
+    return SimulusCLI(args=args)
+
+
+def _assert_all_phases_ran(cli, epochs=2, steps_per_epoch=40):
+    agent, dm, trainer = cli.model, cli.datamodule, cli.trainer
+    assert len(dm.buffer) == epochs * steps_per_epoch
+    assert dm.env_steps == epochs * steps_per_epoch
+    assert len(trainer.optimizers) == len(agent.active_phases)
+    for phase, opt in zip(agent.active_phases, trainer.optimizers):
+        steps = [int(s["step"]) for s in opt.state.values() if "step" in s]
+        assert steps and min(steps) == epochs * 2, f"{phase} optimizer did not step on every batch"
+    assert (Path(trainer.default_root_dir) / "checkpoints" / "last.ckpt").exists()
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1", "simulus/MultiModalSmoke-v0"])
+def test_fit_runs_all_phases(tmp_path, env_id):
+    cli = fit(tmp_path, "--data.env.id", env_id)
+    _assert_all_phases_ran(cli)
+    if env_id == "simulus/MultiModalSmoke-v0":
+        assert cli.datamodule.obs_spec.kinds == ("vector", "categorical", "grid")
+    if env_id == "Pendulum-v1":
+        assert cli.datamodule.action_spec.kind == "continuous"
+
+
+def test_resume_continues_buffer_and_counters(tmp_path):
+    first = fit(tmp_path, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4")
+    assert len(first.datamodule.buffer) == 80
+    saved_obs = first.datamodule.buffer.data["obs/vector"][:80].copy()
+    resumed = fit(tmp_path, "--trainer.max_epochs", "3", "--model.schedule.collection_epochs", "4",
+                  "--ckpt_path", "last")
+    dm = resumed.datamodule
+    assert resumed.trainer.current_epoch == 3
+    assert len(dm.buffer) == 120 and dm.env_steps == 120
+    # the restored part of the buffer is the saved one, and the open episode was closed on resume
+    assert (dm.buffer.data["obs/vector"][:80] == saved_obs).all()
+    assert dm.buffer.data["episode_start"][80] == 80
+
+
+def test_unknown_config_key_names_it(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        fit(tmp_path, "--model.schedule.no_such_key", "3")
+    assert "no_such_key" in capsys.readouterr().err
+
+
+def test_unknown_environment_names_it(tmp_path):
+    with pytest.raises(ValueError, match="NoSuchEnv-v9.*pprint_registry"):
+        fit(tmp_path, "--data.env.id", "NoSuchEnv-v9")
+
+
+def test_inconsistent_schedule_fails_before_training(tmp_path):
+    with pytest.raises(ValueError, match="controller starts after epoch 5 but training ends at epoch 2"):
+        fit(tmp_path, "--model.schedule.controller.start_after", "5")
+    with pytest.raises(ValueError, match="world_model batch of 500 is larger"):
+        fit(tmp_path, "--model.schedule.world_model.batch_size", "500")
+    assert not (tmp_path / "run" / "checkpoints" / "last.ckpt").exists()
+
+
+def test_print_config_reproduces_the_run(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        fit(tmp_path, "--print_config")
+    out = capsys.readouterr().out
+    assert "env_steps_per_epoch: 40" in out and "class_path" not in out.split("model:")[1].split("\n")[0]
