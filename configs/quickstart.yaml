@@ -6,6 +6,9 @@ trainer:
   accelerator: cpu
   devices: 1
   log_every_n_steps: 50
+  callbacks:
+    - class_path: simulus.evaluation.callback.EvaluationCallback
+      init_args: {every_n_epochs: 10, episodes: 8, final_episodes: 100, num_envs: 10, temperature: 0.5}
 data:
   env:
     id: CartPole-v1

@@ -8,6 +8,9 @@ trainer:
   enable_progress_bar: false
   enable_model_summary: false
   log_every_n_steps: 1
+  callbacks:
+    - class_path: simulus.evaluation.callback.EvaluationCallback
+      init_args: {every_n_epochs: 1, episodes: 2, final_episodes: 3, num_envs: 2, max_episode_steps: 50}
 data:
   env:
     id: CartPole-v1

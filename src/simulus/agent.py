@@ -39,10 +39,11 @@ class OptimizersConfig:
 
 
 class ActingPolicy:
-    """The controller acting in a real environment: tokens in, an action out.
+    """The controller acting in ``n`` real environments at once: tokens in, actions out.
 
-    Keeps the LSTM state of one environment (observation step, then the chosen
-    action fed back as its own step, as in burn-in and imagination)."""
+    Keeps one LSTM state per environment (observation step, then the chosen action
+    fed back as its own step, as in burn-in and imagination). With probability
+    ``epsilon`` an environment gets a uniformly random action instead."""
 
     def __init__(self, agent: "SimulusAgent", temperature: float = 1.0, epsilon: float = 0.0, seed: int = 0):
         self.agent = agent
@@ -51,29 +52,44 @@ class ActingPolicy:
         self.rng = np.random.default_rng(seed)
         self.state = None
 
-    def reset(self) -> None:
-        self.state = None
+    def reset(self, index: int | None = None) -> None:
+        """Forget the state of environment ``index`` (all environments when None)."""
+        if index is None or self.state is None:
+            self.state = None
+            return
+        keep = torch.ones(self.state.cores[0][0].shape[0], device=self.agent.device)
+        keep[index] = 0
+        self.state = self.state.masked(keep)
 
     @torch.no_grad()
-    def act(self, obs: dict[str, np.ndarray]):
+    def act_batch(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         agent = self.agent
         ctrl = agent.controller.net
         device = agent.device
+        batch = {k: torch.as_tensor(np.asarray(v), device=device) for k, v in obs.items()}
+        n = next(iter(batch.values())).shape[0]
         if self.state is None:
-            self.state = ctrl.initial_state(1, device)
-        batch = {k: torch.as_tensor(np.asarray(v)[None], device=device) for k, v in obs.items()}
+            self.state = ctrl.initial_state(n, device)
         tokens = agent.tokenizer.net.encode(batch)
-        self.state = ctrl.observe(self.state, tokens, agent.tokenizer.net.codebook())
+        codebook = agent.tokenizer.net.codebook()
+        self.state = ctrl.observe(self.state, tokens, codebook)
         index = ctrl.distribution(ctrl.policy_logits(self.state), self.temperature).sample()
-        if self.epsilon and self.rng.random() < self.epsilon:
-            spec = ctrl.action_spec
-            shape = (1, spec.n) if ctrl.continuous else (1,)
-            high = ctrl.cfg.continuous_levels if ctrl.continuous else spec.n
-            index = torch.as_tensor(self.rng.integers(0, high, shape), device=device)
+        if self.epsilon:
+            explore = torch.as_tensor(self.rng.random(n) < self.epsilon, device=device)
+            if explore.any():
+                high = ctrl.cfg.continuous_levels if ctrl.continuous else ctrl.action_spec.n
+                random = torch.as_tensor(self.rng.integers(0, high, tuple(index.shape)), device=device)
+                mask = explore.view(-1, *([1] * (index.dim() - 1)))
+                index = torch.where(mask, random, index)
         action = ctrl.index_to_action(index)
         self.state = ctrl.feed_action(self.state, action)
-        action = action[0].cpu().numpy()
-        return action.astype(np.float32) if ctrl.continuous else int(action)
+        action = action.cpu().numpy()
+        return action.astype(np.float32) if ctrl.continuous else action.astype(np.int64)
+
+    def act(self, obs: dict[str, np.ndarray]):
+        """One environment: an observation without batch dimension -> one action."""
+        action = self.act_batch({k: np.asarray(v)[None] for k, v in obs.items()})[0]
+        return action if self.agent.controller.net.continuous else int(action)
 
 
 class SimulusAgent(pl.LightningModule):
@@ -187,3 +203,17 @@ class SimulusAgent(pl.LightningModule):
 
     def on_train_epoch_end(self) -> None:
         self.current_phase = "done"
+
+    # ------------------------------------------------------------- evaluation
+    def evaluation_callback(self):
+        from .evaluation.callback import EvaluationCallback
+
+        found = [cb for cb in self.trainer.callbacks if isinstance(cb, EvaluationCallback)]
+        return found[0] if found else EvaluationCallback()
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        """``simulus test --ckpt_path ...``: the final evaluation alone, with test-time wrappers."""
+        self.current_phase = "evaluate"
+        returns = self.evaluation_callback().final_evaluation(self.trainer, self)
+        self.log("test/mean_return", float(np.mean(returns)), batch_size=1)
+        self.log("test/episodes", float(len(returns)), batch_size=1)

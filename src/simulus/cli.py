@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import sys
+import zipfile
 
 from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 from jsonargparse import Namespace
@@ -42,6 +43,17 @@ def default_run_dir(env_id: str, seed) -> str:
     return os.path.join("runs", benchmark_of(env_id), env_id, f"seed_{seed}")
 
 
+def check_checkpoint(path) -> None:
+    """Fail before anything runs when ``--ckpt_path`` names a file that is no checkpoint."""
+    if path in (None, "last", "best", "hpc", "registry") or not isinstance(path, (str, os.PathLike)):
+        return
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if os.path.isfile(path) and not zipfile.is_zipfile(path):
+        raise ValueError(f"checkpoint {path} is corrupt or not a PyTorch checkpoint (not a torch.save zip archive); "
+                         "use the checkpoints/last.ckpt of a run, or --ckpt_path last to resume")
+
+
 class SimulusCLI(LightningCLI):
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("save_config_kwargs", {"overwrite": True})
@@ -60,6 +72,7 @@ class SimulusCLI(LightningCLI):
         trainer = cfg["trainer"]
         if trainer.get("default_root_dir") in (None, "", "."):
             trainer["default_root_dir"] = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
+        check_checkpoint(cfg.get("ckpt_path"))
         if trainer.get("enable_progress_bar") is not False:
             callbacks = list(trainer.get("callbacks") or [])
             if not any("ProgressBar" in str(getattr(c, "class_path", "")) for c in callbacks):

@@ -168,6 +168,10 @@ class ReplayDataModule(pl.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         return DataLoader(PhaseBatches(self), batch_size=None, num_workers=0)
 
+    def test_dataloader(self) -> DataLoader:
+        """One tag: the test step runs the whole final evaluation."""
+        return DataLoader([{"phase": "evaluate"}], batch_size=None)
+
     # ------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
         return {"buffer": self.buffer.state_dict(), "env_steps": self.env_steps, "episodes": self.episodes}

@@ -1,0 +1,96 @@
+"""EvaluationCallback: periodic test episodes, the final evaluation, and the run's
+``results.json`` (read by ``simulus report`` and the RliableCallback)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import lightning.pytorch as pl
+import numpy as np
+import yaml
+
+from .evaluator import run_episodes
+from .results import DEFAULT_VARIANT, write_result
+
+
+class EvaluationCallback(pl.Callback):
+    """Args:
+      every_n_epochs: periodic evaluation interval (0: never).
+      episodes: episodes of a periodic evaluation.
+      final_episodes: episodes of the final evaluation (the run's score).
+      num_envs: test environments run in lockstep.
+      temperature: action temperature at test time (the paper: 0.5).
+      variant: method name in reports (ablations set their own).
+      max_episode_steps: optional cap per test episode (the environments' own
+        limits apply regardless).
+    """
+
+    def __init__(self, every_n_epochs: int = 20, episodes: int = 8, final_episodes: int = 100, num_envs: int = 8,
+                 temperature: float = 0.5, variant: str = DEFAULT_VARIANT, max_episode_steps: int | None = None):
+        self.every_n_epochs = every_n_epochs
+        self.episodes = episodes
+        self.final_episodes = final_episodes
+        self.num_envs = num_envs
+        self.temperature = temperature
+        self.variant = variant
+        self.max_episode_steps = max_episode_steps
+        self.curve: list[dict] = []
+        self.final_returns: list[float] | None = None
+        self._t0 = time.time()
+        self._elapsed = 0.0
+
+    # ----------------------------------------------------------- evaluation
+    def evaluate(self, trainer: pl.Trainer, agent, episodes: int, seed_offset: int) -> list[float]:
+        dm = trainer.datamodule
+        base = 1_000_003 * (dm.seed + 1) + seed_offset
+        return run_episodes(agent, lambda s: dm.make_env(train=False, seed=s), episodes, self.num_envs,
+                            self.temperature, seed=base, max_steps=self.max_episode_steps)
+
+    def on_fit_start(self, trainer, pl_module) -> None:
+        self._t0 = time.time()
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        epoch = trainer.current_epoch + 1
+        if not self.every_n_epochs or epoch % self.every_n_epochs or trainer.sanity_checking:
+            return
+        returns = self.evaluate(trainer, pl_module, self.episodes, seed_offset=epoch)
+        entry = {"epoch": epoch, "env_steps": int(trainer.datamodule.env_steps), "mean_return": float(np.mean(returns)),
+                 "returns": returns}
+        self.curve.append(entry)
+        pl_module.log("eval/mean_return", entry["mean_return"], on_step=False, on_epoch=True, batch_size=1)
+
+    def final_evaluation(self, trainer, pl_module) -> list[float]:
+        returns = self.evaluate(trainer, pl_module, self.final_episodes, seed_offset=0)
+        self.final_returns = returns
+        if trainer.logger is not None and trainer.is_global_zero:
+            trainer.logger.log_metrics({"eval/final_mean_return": float(np.mean(returns)),
+                                        "eval/final_episodes": float(len(returns))}, step=trainer.global_step)
+        self.write(trainer, pl_module)
+        return returns
+
+    def on_fit_end(self, trainer, pl_module) -> None:
+        if self.final_episodes:
+            self.final_evaluation(trainer, pl_module)
+
+    # -------------------------------------------------------------- results
+    def run_dir(self, trainer) -> Path:
+        return Path(trainer.log_dir or trainer.default_root_dir)
+
+    def write(self, trainer, pl_module) -> Path | None:
+        if not trainer.is_global_zero or self.final_returns is None:
+            return None
+        dm = trainer.datamodule
+        run_dir = self.run_dir(trainer)
+        config_file = run_dir / "config.yaml"
+        config = yaml.safe_load(config_file.read_text()) if config_file.exists() else dict(pl_module.hparams)
+        return write_result(run_dir, benchmark=dm.benchmark, env_id=dm.env_cfg.id, seed=int(dm.seed),
+                            variant=self.variant, env_steps=int(dm.env_steps), final_returns=self.final_returns,
+                            eval_curve=self.curve, wall_time_s=float(time.time() - self._t0), config=config)
+
+    # ------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        return {"curve": self.curve}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.curve = list(state.get("curve", []))

@@ -1,0 +1,65 @@
+"""Test-time episodes: the policy in eval mode, several environments in lockstep,
+exactly the requested number of episodes."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+
+def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_envs: int = 8,
+                 temperature: float = 0.5, seed: int = 0, max_steps: int | None = None) -> list[float]:
+    """Return the (raw, unclipped) returns of exactly ``episodes`` test episodes.
+
+    ``make_env(seed)`` builds one test-time environment. ``num_envs`` of them run in
+    lockstep and share one batched policy call per step; an environment starts a new
+    episode only while fewer than ``episodes`` have been started, so the count is
+    exact whatever ``num_envs`` is. Episodes are assigned to environments in the
+    order they start, so the result does not depend on which finishes first.
+    """
+    if episodes < 1:
+        return []
+    n = min(num_envs, episodes)
+    envs = [make_env(seed + i) for i in range(n)]
+    was_training = agent.training
+    agent.eval()
+    policy = agent.policy(temperature=temperature, epsilon=0.0, seed=seed)
+    returns: list[float] = []
+    try:
+        obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+        started = n
+        active = list(range(n))
+        totals = np.zeros(n)
+        steps = np.zeros(n, dtype=np.int64)
+        policy.reset()
+        while active:
+            batch = {k: np.stack([obs[i][k] for i in active]) for k in obs[active[0]]}
+            actions = policy.act_batch(batch)
+            # the policy's state rows follow ``active``; keep them aligned when envs stop
+            still = []
+            for row, i in enumerate(active):
+                o, r, term, trunc, info = envs[i].step(actions[row])
+                totals[i] += float(info.get("raw_reward", r))
+                steps[i] += 1
+                done = term or trunc or (max_steps is not None and steps[i] >= max_steps)
+                if not done:
+                    obs[i] = o
+                    still.append(row)
+                    continue
+                returns.append(float(totals[i]))
+                if started < episodes:
+                    started += 1
+                    obs[i], _ = envs[i].reset()
+                    totals[i], steps[i] = 0.0, 0
+                    policy.reset(row)
+                    still.append(row)
+            if len(still) < len(active):
+                keep = np.array(still)
+                policy.state = type(policy.state)([(h[keep], c[keep]) for h, c in policy.state.cores])
+                active = [active[r] for r in still]
+    finally:
+        agent.train(was_training)
+        for env in envs:
+            env.close()
+    return returns

@@ -1,0 +1,91 @@
+"""Evaluation: exact episode counts, test-time wrappers, results.json, `simulus test`."""
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from simulus.cli import SimulusCLI
+from simulus.evaluation.evaluator import run_episodes
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = str(ROOT / "configs" / "tiny.yaml")
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    cli = SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(root / "run")])
+    return cli, root / "run"
+
+
+class CountingEnv(gym.Wrapper):
+    resets = 0
+
+    def reset(self, **kw):
+        CountingEnv.resets += 1
+        return self.env.reset(**kw)
+
+
+@pytest.mark.parametrize("episodes,num_envs", [(7, 3), (5, 8), (4, 4)])
+def test_final_evaluation_runs_exactly_the_configured_episodes(trained, episodes, num_envs):
+    cli, _ = trained
+    dm = cli.datamodule
+    made = []
+
+    def make(seed):
+        made.append(seed)
+        return CountingEnv(dm.make_env(train=False, seed=seed))
+
+    CountingEnv.resets = 0
+    returns = run_episodes(cli.model, make, episodes, num_envs=num_envs, max_steps=30)
+    assert len(returns) == episodes
+    assert CountingEnv.resets == episodes
+    assert len(made) == min(episodes, num_envs)
+    assert cli.model.training  # the policy went back to train mode
+
+
+def test_evaluation_uses_test_time_wrappers(trained, monkeypatch):
+    cli, _ = trained
+    dm = cli.datamodule
+    seen = []
+    orig = dm.make_env
+
+    def spy(train=True, seed=None):
+        seen.append(train)
+        return orig(train=train, seed=seed)
+
+    monkeypatch.setattr(dm, "make_env", spy)
+    cb = cli.model.evaluation_callback()
+    cb.evaluate(cli.trainer, cli.model, 2, seed_offset=0)
+    assert seen and not any(seen)
+
+
+def test_fit_writes_results_json(trained):
+    _, run = trained
+    result = json.loads((run / "results.json").read_text())
+    assert result["format"] == "simulus-result/1"
+    assert result["benchmark"] == "gym" and result["env_id"] == "CartPole-v1"
+    assert len(result["final_returns"]) == 3
+    assert result["final_mean_return"] == pytest.approx(np.mean(result["final_returns"]))
+    assert [e["epoch"] for e in result["eval_curve"]] == [1, 2]
+    assert result["env_steps"] == 80 and result["config"]["model"]["schedule"]["env_steps_per_epoch"] == 40
+
+
+def test_simulus_test_runs_the_final_evaluation_on_a_checkpoint(trained, tmp_path):
+    _, run = trained
+    ckpt = run / "checkpoints" / "last.ckpt"
+    out = tmp_path / "test_run"
+    cli = SimulusCLI(args=["test", "--config", TINY, "--trainer.default_root_dir", str(out), "--ckpt_path", str(ckpt)])
+    result = json.loads((out / "results.json").read_text())
+    assert len(result["final_returns"]) == 3 and result["env_steps"] == 80
+    assert cli.trainer.callback_metrics["test/episodes"] == 3
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="bad.ckpt is corrupt or not a PyTorch checkpoint"):
+        SimulusCLI(args=["test", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "r"), "--ckpt_path", str(bad)])

@@ -1,0 +1,373 @@
+"""Tests of the VQ-VAE image tokenizer and the LPIPS perceptual loss."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from simulus.nn.perceptual import (
+    LPIPS,
+    LPIPS_LIN_ALT_FILENAME,
+    LPIPS_LIN_FILENAME,
+    VGG16_FILENAME,
+    WEIGHTS_DIR_ENV,
+    PerceptualWeightsNotFoundError,
+)
+from simulus.nn.tokenizers.base import ModalityTokenizer
+from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig, upsample_conv
+
+AUTHORS_PARAM_COUNT = 5_596_931
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _frames(batch: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (batch, 64, 64, 3), dtype=torch.uint8, generator=g)
+
+
+def _smooth_frames(batch: int, seed: int = 0) -> torch.Tensor:
+    """Low-frequency images (learnable in a few steps, unlike pure noise)."""
+    g = torch.Generator().manual_seed(seed)
+    coarse = torch.rand(batch, 3, 4, 4, generator=g)
+    return F.interpolate(coarse, size=(64, 64), mode="bilinear", align_corners=False).permute(0, 2, 3, 1)
+
+
+def _tokenizer(**overrides) -> ImageTokenizer:
+    torch.manual_seed(0)
+    overrides.setdefault("perceptual_weight", 0.0)
+    return ImageTokenizer(ImageTokenizerConfig(**overrides))
+
+
+@pytest.fixture(scope="module")
+def tokenizer() -> ImageTokenizer:
+    return _tokenizer()
+
+
+@pytest.fixture(scope="module")
+def lpips() -> LPIPS:
+    return LPIPS.random_init(seed=0)
+
+
+@pytest.fixture
+def no_weights_anywhere(tmp_path, monkeypatch):
+    """An empty torch hub cache, no $SIMULUS_WEIGHTS_DIR, no lpips package."""
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch_home"))
+    monkeypatch.delenv(WEIGHTS_DIR_ENV, raising=False)
+    monkeypatch.setattr("simulus.nn.perceptual._lpips_package_lin_file", lambda: None)
+    return tmp_path
+
+
+def _save_upstream_format(model: LPIPS, folder: Path, lin_name: str = LPIPS_LIN_FILENAME) -> None:
+    """Write a torchvision-format VGG16 file and an lpips-format linear-layer file."""
+    folder.mkdir(parents=True, exist_ok=True)
+    state = model.state_dict()
+    vgg = {k: v.clone() for k, v in state.items() if k.startswith("features.")}
+    vgg["classifier.0.weight"] = torch.zeros(4, 2)  # torchvision files carry the classifier too
+    vgg["classifier.0.bias"] = torch.zeros(4)
+    lin = {k: v.clone() for k, v in state.items() if k.startswith("lin")}
+    torch.save(vgg, folder / VGG16_FILENAME)
+    torch.save(lin, folder / lin_name)
+
+
+def _assert_same_weights(a: LPIPS, b: LPIPS) -> None:
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+
+
+# ---------------------------------------------------------------------- architecture
+
+
+def test_interface_attributes(tokenizer):
+    assert isinstance(tokenizer, ModalityTokenizer)
+    assert tokenizer.kind == "image"
+    assert tokenizer.tokens_per_obs == 64
+    assert tokenizer.vocab_sizes == (512,)
+    assert tokenizer.trainable is True
+
+
+def test_trainable_parameter_count_matches_authors(lpips):
+    model = ImageTokenizer(ImageTokenizerConfig(perceptual_weight=1.0), perceptual=lpips)
+    n = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    assert abs(n - AUTHORS_PARAM_COUNT) / AUTHORS_PARAM_COUNT < 0.03, n
+    assert n == AUTHORS_PARAM_COUNT, f"{n} != {AUTHORS_PARAM_COUNT} (within 3%, but no longer exact)"
+    assert sum(p.numel() for p in model.trainable_parameters()) == n
+
+
+def test_encoder_output_and_token_shapes(tokenizer):
+    x = _frames(3)
+    z = tokenizer.encoder_features(x)
+    assert z.shape == (3, 256, 8, 8)
+    tokens = tokenizer.encode(x)
+    assert tokens.shape == (3, 64)
+    assert tokens.dtype == torch.int64
+    assert int(tokens.min()) >= 0 and int(tokens.max()) < 512
+
+
+def test_encode_accepts_extra_batch_dims_and_floats(tokenizer):
+    x = _frames(6).view(2, 3, 64, 64, 3)
+    tokens = tokenizer.encode(x)
+    assert tokens.shape == (2, 3, 64)
+    assert torch.equal(tokens.view(6, 64), tokenizer.encode(x.view(6, 64, 64, 3)))
+    assert torch.equal(tokenizer.encode(x.float() / 255.0), tokens)
+
+
+def test_encode_rejects_wrong_layout(tokenizer):
+    with pytest.raises(ValueError, match="expected frames"):
+        tokenizer.encode(torch.zeros(2, 3, 64, 64, dtype=torch.uint8))  # CHW instead of HWC
+
+
+def test_decode_shape_and_range(tokenizer):
+    tokens = torch.randint(0, 512, (2, 3, 64))
+    with torch.no_grad():
+        frames = tokenizer.decode(tokens)
+    assert frames.shape == (2, 3, 64, 64, 3)
+    assert frames.dtype == torch.float32
+    assert float(frames.min()) >= 0.0 and float(frames.max()) <= 1.0
+
+
+def test_codebook_vectors_equal_latents(tokenizer):
+    x = _frames(2)
+    tokens = tokenizer.encode(x)
+    latents = tokenizer.latents(tokens)
+    assert latents.shape == (2, 256, 8, 8)
+    assert latents.is_contiguous()
+    table = tokenizer.embedding_table
+    assert table.shape == (512, 256)
+    assert table is tokenizer.codebook.weight
+    for b in range(2):
+        for i in range(8):
+            for j in range(8):
+                assert torch.equal(latents[b, :, i, j], table[tokens[b, i * 8 + j]])
+    # The quantiser's output is the same grid of codebook vectors.
+    _, z_q = tokenizer.quantize(tokenizer.encoder_features(x))
+    assert torch.equal(z_q, latents)
+
+
+def test_tokens_are_nearest_codebook_entries(tokenizer):
+    x = _frames(2, seed=3)
+    z = tokenizer.encoder_features(x).permute(0, 2, 3, 1).reshape(-1, 256)
+    brute = torch.cdist(z.double(), tokenizer.embedding_table.double()).argmin(dim=1)
+    assert torch.equal(tokenizer.encode(x).flatten(), brute)
+
+
+def test_fused_upsample_conv_equals_upsample_then_conv():
+    torch.manual_seed(0)
+    x = torch.randn(2, 16, 5, 7, dtype=torch.float64)
+    weight = torch.randn(8, 16, 3, 3, dtype=torch.float64)
+    bias = torch.randn(8, dtype=torch.float64)
+    literal = F.conv2d(F.interpolate(x, scale_factor=2.0, mode="nearest-exact"), weight, bias, padding=1)
+    fused = upsample_conv(x, weight, bias)
+    assert fused.shape == literal.shape == (2, 8, 10, 14)
+    assert torch.allclose(fused, literal, atol=1e-10)
+
+
+def test_fused_and_literal_decoders_agree(tokenizer):
+    literal = _tokenizer(fused_upsample=False, channels_last=False)
+    literal.load_state_dict(tokenizer.state_dict())
+    tokenizer.eval()
+    literal.eval()
+    try:
+        tokens = torch.randint(0, 512, (2, 64))
+        assert torch.allclose(tokenizer.decode(tokens), literal.decode(tokens), atol=1e-5)
+    finally:
+        tokenizer.train()
+
+
+# ---------------------------------------------------------------------- training
+
+
+def test_straight_through_gradients_reach_encoder():
+    model = _tokenizer()
+    out = model(_frames(2))
+    # Forward values come from the quantised vectors ...
+    with torch.no_grad():
+        assert torch.allclose(out.reconstruction, model.decoder(out.z_q), atol=1e-3)
+    # ... while the gradient skips the quantiser.
+    F.mse_loss(out.reconstruction, out.inputs).backward()
+    encoder_grad = model.encoder.conv_in.weight.grad
+    assert encoder_grad is not None and float(encoder_grad.abs().sum()) > 0
+    # The reconstruction path passes through the straight-through estimator only:
+    # the codebook gets no gradient from it.
+    assert model.codebook.weight.grad is None or float(model.codebook.weight.grad.abs().sum()) == 0.0
+
+
+def test_loss_terms_and_logs():
+    model = _tokenizer()
+    out = model.loss(_frames(2))
+    assert out.loss.dim() == 0 and torch.isfinite(out.loss)
+    for key in ("recon", "codebook", "commitment", "perceptual", "codebook_usage", "codebook_perplexity"):
+        assert key in out.logs and not out.logs[key].requires_grad
+    logs = out.logs
+    expected = logs["recon"] + logs["codebook"] + model.config.commitment_weight * logs["commitment"]
+    assert torch.allclose(out.loss.detach(), expected)
+    assert 0 < float(logs["codebook_usage"]) <= 1
+    assert 1 <= float(logs["codebook_perplexity"]) <= 128  # at most the number of tokens
+    out.loss.backward()
+    assert model.codebook.weight.grad is not None and float(model.codebook.weight.grad.abs().sum()) > 0
+
+
+def test_few_optimisation_steps_reduce_loss():
+    # At the paper's learning rate the reconstruction improves at once, while the
+    # VQ terms grow slowly as the (tiny-initialised) codebook chases the encoder.
+    model = _tokenizer()
+    x = _smooth_frames(4)
+    opt = torch.optim.AdamW(model.trainable_parameters(), lr=1e-4, weight_decay=0.01)
+    losses, recons = [], []
+    for _ in range(5):
+        opt.zero_grad(set_to_none=True)
+        out = model.loss(x)
+        out.loss.backward()
+        opt.step()
+        losses.append(float(out.loss.detach()))
+        recons.append(float(out.logs["recon"]))
+    assert losses[-1] < 0.85 * losses[0], losses
+    assert recons[-1] < 0.5 * recons[0], recons
+
+
+def test_bf16_autocast_loss_is_finite():
+    model = _tokenizer()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model.loss(_frames(2))
+    out.loss.backward()
+    assert out.loss.dtype == torch.float32 and torch.isfinite(out.loss)
+
+
+# ---------------------------------------------------------------------- perceptual loss
+
+
+def test_lpips_is_frozen_and_zero_for_identical_images(lpips):
+    assert all(not p.requires_grad for p in lpips.parameters())
+    lpips.train()
+    assert not lpips.training and not any(m.training for m in lpips.modules())
+    x = torch.rand(2, 3, 64, 64) * 2 - 1
+    d = lpips(x, x.clone())
+    assert d.shape == (2,)
+    assert torch.equal(d, torch.zeros(2))
+
+
+def test_lpips_positive_for_different_images_and_gradients_reach_input_only(lpips):
+    x = torch.rand(2, 3, 64, 64) * 2 - 1
+    y = (torch.rand(2, 3, 64, 64) * 2 - 1).requires_grad_()
+    d = lpips(x, y)
+    assert bool((d > 0).all())
+    d.sum().backward()
+    assert y.grad is not None and torch.isfinite(y.grad).all() and float(y.grad.abs().sum()) > 0
+    assert all(p.grad is None for p in lpips.parameters())
+
+
+def test_tokenizer_with_perceptual_loss(lpips):
+    torch.manual_seed(0)
+    model = ImageTokenizer(ImageTokenizerConfig(perceptual_weight=1.0), perceptual=lpips)
+    model.train()
+    assert model.perceptual is lpips and not lpips.training
+    out = model.loss(_frames(2))
+    assert float(out.logs["perceptual"]) > 0
+    logs = out.logs
+    expected = logs["recon"] + logs["codebook"] + logs["commitment"] + logs["perceptual"]
+    assert torch.allclose(out.loss.detach(), expected, rtol=1e-5)
+    out.loss.backward()
+    assert all(p.grad is None for p in lpips.parameters())
+    assert model.encoder.conv_in.weight.grad is not None
+    # Checkpoints leave the frozen network out, and load back strictly.
+    state = model.state_dict()
+    assert not any(k.startswith("perceptual.") for k in state)
+    fresh = ImageTokenizer(ImageTokenizerConfig(perceptual_weight=1.0), perceptual=LPIPS.random_init(seed=1))
+    fresh.load_state_dict(state)
+    assert torch.equal(fresh.embedding_table, model.embedding_table)
+    # ... and a state dict that does carry LPIPS weights does not overwrite the module's own.
+    before = fresh.perceptual.features[0].weight.clone()
+    fresh.load_state_dict({**state, "perceptual.features.0.weight": torch.zeros_like(before)})
+    assert torch.equal(fresh.perceptual.features[0].weight, before)
+
+
+def test_perceptual_weight_zero_builds_no_network(no_weights_anywhere):
+    model = ImageTokenizer(ImageTokenizerConfig(perceptual_weight=0.0))
+    assert model.perceptual is None
+    assert float(model.loss(_frames(1)).logs["perceptual"]) == 0.0
+
+
+# ---------------------------------------------------------------------- weight loading
+
+
+def test_load_torchvision_and_lpips_format_files(tmp_path, lpips, no_weights_anywhere):
+    folder = tmp_path / "weights"
+    _save_upstream_format(lpips, folder)
+    loaded = LPIPS.from_pretrained(folder)
+    _assert_same_weights(loaded, lpips)
+    assert all(not p.requires_grad for p in loaded.parameters()) and not loaded.training
+    x, y = torch.rand(2, 1, 3, 32, 32) * 2 - 1
+    assert torch.allclose(loaded(x, y), lpips(x, y))
+
+
+def test_load_from_env_dir_with_upstream_lin_name(tmp_path, lpips, no_weights_anywhere, monkeypatch):
+    folder = tmp_path / "env_weights"
+    _save_upstream_format(lpips, folder, lin_name=LPIPS_LIN_ALT_FILENAME)
+    monkeypatch.setenv(WEIGHTS_DIR_ENV, str(folder))
+    _assert_same_weights(LPIPS.from_pretrained(), lpips)
+
+
+def test_load_from_torch_hub_cache(tmp_path, lpips, no_weights_anywhere):
+    _save_upstream_format(lpips, Path(torch.hub.get_dir()) / "checkpoints")
+    _assert_same_weights(LPIPS.from_pretrained(None), lpips)
+
+
+def test_load_combined_file_and_tokenizer_config_path(tmp_path, lpips, no_weights_anywhere):
+    combined = tmp_path / "lpips_full.pth"
+    torch.save(lpips.state_dict(), combined)
+    _assert_same_weights(LPIPS.from_pretrained(combined), lpips)
+    model = ImageTokenizer(ImageTokenizerConfig(perceptual_weights_path=str(combined)))
+    assert model.perceptual is not None
+    _assert_same_weights(model.perceptual, lpips)
+
+
+def test_mismatched_weight_file_is_rejected(tmp_path, lpips, no_weights_anywhere):
+    folder = tmp_path / "bad"
+    _save_upstream_format(lpips, folder)
+    vgg = torch.load(folder / VGG16_FILENAME, weights_only=True)
+    del vgg["features.28.weight"]
+    torch.save(vgg, folder / VGG16_FILENAME)
+    with pytest.raises(ValueError, match="features.28.weight|28.weight"):
+        LPIPS.from_pretrained(folder)
+
+
+def test_missing_weights_give_actionable_error(no_weights_anywhere):
+    with pytest.raises(FileNotFoundError) as info:
+        LPIPS.from_pretrained()
+    assert isinstance(info.value, PerceptualWeightsNotFoundError)
+    message = str(info.value)
+    assert "scripts/fetch_perceptual_weights.py" in message
+    assert "perceptual_weight: 0" in message
+    assert VGG16_FILENAME in message and LPIPS_LIN_FILENAME in message
+    assert WEIGHTS_DIR_ENV in message
+
+
+def test_tokenizer_construction_fails_early_without_weights(no_weights_anywhere):
+    with pytest.raises(PerceptualWeightsNotFoundError, match="perceptual_weight: 0"):
+        ImageTokenizer(ImageTokenizerConfig(perceptual_weight=1.0))
+    with pytest.raises(PerceptualWeightsNotFoundError, match="does not exist"):
+        ImageTokenizer(ImageTokenizerConfig(perceptual_weights_path=str(no_weights_anywhere / "nowhere")))
+
+
+def test_fetch_script_verifies_local_files(tmp_path, lpips, no_weights_anywhere, monkeypatch):
+    spec = importlib.util.spec_from_file_location("fetch_perceptual_weights", REPO_ROOT / "scripts" / "fetch_perceptual_weights.py")
+    assert spec is not None and spec.loader is not None
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    folder = tmp_path / "fetched"
+    _save_upstream_format(lpips, folder)
+
+    def no_network(url, dest, timeout=60.0):  # the files exist: nothing may be downloaded
+        raise AssertionError(f"unexpected download of {url}")
+
+    monkeypatch.setattr(script, "download", no_network)
+    # A random VGG file cannot carry torchvision's hash: verification must say so.
+    with pytest.raises(RuntimeError, match="SHA-256"):
+        script.main(["--dir", str(folder)])
+    monkeypatch.setattr(script, "VGG16_SHA256_PREFIX", script.sha256_of(folder / VGG16_FILENAME)[:8])
+    assert script.main(["--dir", str(folder)]) == 0
