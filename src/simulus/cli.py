@@ -66,13 +66,18 @@ class SimulusCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         parser.link_arguments("seed_everything", "data.seed")
 
+    def parse_arguments(self, parser, args) -> None:
+        super().parse_arguments(parser, args)
+        sub = self.config.get("subcommand")
+        # before LightningCLI reads the checkpoint's hyperparameters
+        check_checkpoint((self.config[sub] if sub else self.config).get("ckpt_path"))
+
     def before_instantiate_classes(self) -> None:
         """Give every run a stable directory so that ``--ckpt_path last`` finds its checkpoint."""
         cfg = self.config[self.subcommand] if self.subcommand else self.config
         trainer = cfg["trainer"]
         if trainer.get("default_root_dir") in (None, "", "."):
             trainer["default_root_dir"] = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
-        check_checkpoint(cfg.get("ckpt_path"))
         if trainer.get("enable_progress_bar") is not False:
             callbacks = list(trainer.get("callbacks") or [])
             if not any("ProgressBar" in str(getattr(c, "class_path", "")) for c in callbacks):
