@@ -91,16 +91,18 @@ class ReplayDataModule(pl.LightningDataModule):
       priority: prioritized world-model replay (SPEC 5).
       epsilon: probability of a uniformly random action while collecting.
       temperature: action-sampling temperature while collecting.
+      temperature_overrides: per environment id, a collection temperature that
+        replaces ``temperature`` (the paper: Freeway 0.01).
       seed: environment and sampler seed (rank ``r`` uses ``seed + r``).
     """
 
     def __init__(self, env: EnvConfig | None = None, priority: PriorityConfig | None = None, epsilon: float = 0.01,
-                 temperature: float = 1.0, seed: int = 0):
+                 temperature: float = 1.0, temperature_overrides: dict[str, float] | None = None, seed: int = 0):
         super().__init__()
         self.env_cfg = env or EnvConfig()
         self.priority = priority or PriorityConfig()
         self.epsilon = epsilon
-        self.temperature = temperature
+        self.temperature = (temperature_overrides or {}).get(self.env_cfg.id, temperature)
         self.seed = seed
         self.env = None
         self.buffer: ReplayBuffer | None = None

@@ -35,7 +35,12 @@ def token_layout(tokenizer: MultiModalTokenizer, action_tokenizer: ActionTokeniz
 def build_networks(obs_spec: ObsSpec, action_spec: ActionSpec, tokenizer: TokenizerConfig | None = None,
                    world_model: WorldModelConfig | None = None, controller: ControllerConfig | None = None) -> Networks:
     controller = controller or ControllerConfig()
+    world_model = world_model or WorldModelConfig()
     tok = MultiModalTokenizer(obs_spec, tokenizer)
+    if tok.image is not None and tok.image.embedding_table.shape[1] != world_model.retnet.d_model:
+        raise ValueError(f"the image codebook vectors are the world model's image-token embeddings: "
+                         f"tokenizer.image.embed_dim ({tok.image.embedding_table.shape[1]}) must equal "
+                         f"world_model.retnet.d_model ({world_model.retnet.d_model})")
     act = ActionTokenizer(action_spec, controller.continuous_levels)
     wm = WorldModel(token_layout(tok, act), world_model)
     image_latent = None

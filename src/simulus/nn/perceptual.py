@@ -34,6 +34,7 @@ from torch import nn
 
 __all__ = [
     "LPIPS",
+    "LPIPS_LIN_ALT_FILENAME",
     "LPIPS_LIN_FILENAME",
     "LPIPS_LIN_URL",
     "PerceptualWeightsNotFoundError",
@@ -215,6 +216,8 @@ class LPIPS(nn.Module):
                     vgg_state = combined
                 if any(k.startswith("lin") for k in combined):
                     lin_state = combined
+                if vgg_state is None and lin_state is None:
+                    raise ValueError(f"{p} holds neither VGG16 (features.*) nor LPIPS (lin*) weights")
             elif p.is_dir():
                 folders.append(p)
             else:

@@ -1,0 +1,63 @@
+"""The shipped benchmark configs: they parse, and their networks have the
+authors' sizes (SPEC 10; the issue's DMC / Craftax figures)."""
+
+from pathlib import Path
+
+import pytest
+
+from simulus.cli import SimulusCLI
+from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CRAFTAX_OBS = ObsSpec((ModalitySpec("vector", (47,)), ModalitySpec("categorical", (1,), (4,)),
+                       ModalitySpec("grid", (9, 11), (37, 5, 40, 20))))
+ATARI_OBS = ObsSpec((ModalitySpec("image", (64, 64, 3)),))
+
+
+def _agent(config, *extra):
+    return SimulusCLI(args=["--config", str(ROOT / "configs" / config), *extra], run=False).model
+
+
+def _count(module):
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+@pytest.mark.parametrize("config,obs,action,wm,ctrl", [
+    ("dmc.yaml", ObsSpec((ModalitySpec("vector", (24,)),)), ActionSpec("continuous", 6), 5_686_068, 2_559_027),
+    ("craftax.yaml", CRAFTAX_OBS, ActionSpec("discrete", 43), 7_232_006, 5_784_364),
+])
+def test_parameter_counts_within_5_percent(config, obs, action, wm, ctrl):
+    agent = _agent(config)
+    agent.build(obs, action)
+    assert _count(agent.world_model.net) == pytest.approx(wm, rel=0.05)
+    assert _count(agent.controller.net) == pytest.approx(ctrl, rel=0.05)
+
+
+def test_spec10_atari_parameter_counts_within_3_percent():
+    agent = _agent("atari.yaml", "--model.tokenizer.image.perceptual_weight", "0")
+    agent.build(ATARI_OBS, ActionSpec("discrete", 6))
+    assert _count(agent.tokenizer.net) == pytest.approx(5_596_931, rel=0.03)
+    assert _count(agent.world_model.net) == pytest.approx(10_814_595, rel=0.03)
+    assert _count(agent.controller.net) == pytest.approx(4_641_095, rel=0.03)
+    assert agent.tokenizer.net.tokens_per_obs == 64
+
+
+@pytest.mark.parametrize("config", ["quickstart.yaml", "tiny.yaml", "atari.yaml", "dmc.yaml", "craftax.yaml"])
+def test_configs_schedules_are_consistent(config):
+    cli = SimulusCLI(args=["--config", str(ROOT / "configs" / config), "--model.tokenizer.image.perceptual_weight", "0"]
+                     if config == "atari.yaml" else ["--config", str(ROOT / "configs" / config)], run=False)
+    cli.model.schedule.validate(cli.trainer.max_epochs)
+
+
+def test_paper_schedules():
+    atari = _agent("atari.yaml").schedule
+    assert atari.total_env_steps == 100_000
+    assert [atari.plan(e).phases for e in (4, 5, 25, 50)] == [
+        (), (("tokenizer", 200, 128),), (("tokenizer", 200, 128), ("world_model", 200, 32)),
+        (("tokenizer", 200, 128), ("world_model", 200, 32), ("controller", 80, 128))]
+    assert atari.plan(499).collect_steps == 200 and atari.plan(500).collect_steps == 0
+    dmc = _agent("dmc.yaml").schedule
+    assert dmc.total_env_steps == 500_000
+    assert dmc.plan(20, tokenizer_trainable=False).critic_only and not dmc.plan(25, tokenizer_trainable=False).critic_only
+    assert _agent("craftax.yaml").schedule.total_env_steps == 1_000_000
