@@ -23,7 +23,7 @@ model:
     world_model: {steps: 2, batch_size: 4, start_after: 0}
     controller: {steps: 2, batch_size: 4, start_after: 0}
   tokenizer:
-    image: {perceptual_weight: 0.0}
+    image: {base_channels: 8, embed_dim: 16, codebook_size: 32, perceptual_weight: 0.0}
   world_model:
     retnet: {d_model: 16, num_layers: 1, num_heads: 2, dropout: 0.0, decay_blocks: [1.0, 4.0], chunk_blocks: 2}
     ensemble_size: 4

@@ -27,10 +27,16 @@ def _assert_all_phases_ran(cli, epochs=2, steps_per_epoch=40):
     assert (Path(trainer.default_root_dir) / "checkpoints" / "last.ckpt").exists()
 
 
-@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1", "simulus/MultiModalSmoke-v0"])
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1", "simulus/MultiModalSmoke-v0", "Breakout", "walker-run",
+                                    "Craftax-Symbolic-v1"])
 def test_fit_runs_all_phases(tmp_path, env_id):
+    if env_id.startswith("Craftax"):
+        pytest.importorskip("craftax", reason="needs the craftax extra: pip install 'simulus[craftax]'")
     cli = fit(tmp_path, "--data.env.id", env_id)
     _assert_all_phases_ran(cli)
+    if env_id == "Breakout":
+        assert cli.model.active_phases == ("tokenizer", "world_model", "controller")
+        assert cli.datamodule.buffer.data["obs/image"].dtype.name == "uint8"
     if env_id == "simulus/MultiModalSmoke-v0":
         assert cli.datamodule.obs_spec.kinds == ("vector", "categorical", "grid")
     if env_id == "Pendulum-v1":
