@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import lightning.pytorch as pl
 import numpy as np
 import torch
+from torchmetrics import MeanMetric
 
 from .modules.controller import ControllerModule, ImaginationConfig
 from .modules.optim import OptimConfig
@@ -112,6 +113,9 @@ class SimulusAgent(pl.LightningModule):
         self.automatic_optimization = False
         self.current_phase = "setup"
         self._built = False
+        # episode statistics of the collected steps, reduced over all ranks when logged
+        self.episode_return = MeanMetric()
+        self.episode_length = MeanMetric()
 
     # ------------------------------------------------------------------ build
     @property
@@ -170,13 +174,16 @@ class SimulusAgent(pl.LightningModule):
         if not hasattr(self, "_acting"):
             self._acting = self.policy(seed=dm.seed + dm.rank)
         finished = dm.collect(self._acting, steps)
-        if finished:
-            self.log("train/episode_return", float(np.mean([r for r, _ in finished])), on_step=False,
-                     on_epoch=True, batch_size=1)
-            self.log("train/episode_length", float(np.mean([n for _, n in finished])), on_step=False, on_epoch=True,
-                     batch_size=1)
+        for ret, length in finished:
+            self.episode_return.update(ret)
+            self.episode_length.update(length)
+        if self.episode_return.update_count:
+            self.log("train/episode_return", self.episode_return, on_step=False, on_epoch=True)
+            self.log("train/episode_length", self.episode_length, on_step=False, on_epoch=True)
+        # env_steps is global (all ranks); the buffer size is this rank's shard
         self.log("env_steps", float(dm.env_steps), on_step=False, on_epoch=True, reduce_fx="max", batch_size=1)
-        self.log("buffer_size", float(len(dm.buffer)), on_step=False, on_epoch=True, reduce_fx="max", batch_size=1)
+        self.log("buffer_size", float(len(dm.buffer)), on_step=False, on_epoch=True, reduce_fx="sum", batch_size=1,
+                 sync_dist=True)
 
     def training_step(self, batch: dict, batch_idx: int) -> None:
         phase = batch["phase"]
@@ -198,8 +205,10 @@ class SimulusAgent(pl.LightningModule):
         if phase == "world_model":
             self.datamodule.buffer.update_priorities(batch["indices"], out.per_sample_loss)
             out.logs["priority_mean"] = torch.as_tensor(self.datamodule.buffer.data["priority"][: len(self.datamodule.buffer)].mean())
-        self.log(f"{phase}/loss", out.loss.detach(), on_step=False, on_epoch=True, batch_size=1)
-        self.log_dict({f"{phase}/{k}": v for k, v in out.logs.items()}, on_step=False, on_epoch=True, batch_size=1)
+        sync = self.trainer.world_size > 1  # epoch means over all ranks, reduced once at epoch end
+        self.log(f"{phase}/loss", out.loss.detach(), on_step=False, on_epoch=True, batch_size=1, sync_dist=sync)
+        self.log_dict({f"{phase}/{k}": v for k, v in out.logs.items()}, on_step=False, on_epoch=True, batch_size=1,
+                      sync_dist=sync)
 
     def on_train_epoch_end(self) -> None:
         self.current_phase = "done"

@@ -43,6 +43,24 @@ def default_run_dir(env_id: str, seed) -> str:
     return os.path.join("runs", benchmark_of(env_id), env_id, f"seed_{seed}")
 
 
+_UNUSED_OK = {"ddp": "ddp_find_unused_parameters_true", "ddp_spawn": "ddp_spawn_find_unused_parameters_true"}
+
+
+def ddp_strategy(strategy, devices, num_nodes):
+    """Each phase trains one of three modules, so under DDP the other two modules'
+    parameters are unused in that step: plain ``ddp`` would fail at the first step.
+    ``ddp``/``ddp_spawn`` (and ``auto`` on several devices) become their
+    find-unused-parameters variants."""
+    if isinstance(strategy, str) and strategy in _UNUSED_OK:
+        return _UNUSED_OK[strategy]
+    several = (num_nodes or 1) > 1 or devices in ("auto", -1, "-1") or (
+        isinstance(devices, int) and devices > 1) or (isinstance(devices, str) and devices.isdigit() and int(devices) > 1) or (
+        isinstance(devices, (list, tuple)) and len(devices) > 1) or (isinstance(devices, str) and "," in devices)
+    if strategy in (None, "auto") and several:
+        return "ddp_find_unused_parameters_true"
+    return strategy
+
+
 def check_checkpoint(path) -> None:
     """Fail before anything runs when ``--ckpt_path`` names a file that is no checkpoint."""
     if path in (None, "last", "best", "hpc", "registry") or not isinstance(path, (str, os.PathLike)):
@@ -78,6 +96,7 @@ class SimulusCLI(LightningCLI):
         trainer = cfg["trainer"]
         if trainer.get("default_root_dir") in (None, "", "."):
             trainer["default_root_dir"] = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
+        trainer["strategy"] = ddp_strategy(trainer.get("strategy"), trainer.get("devices"), trainer.get("num_nodes"))
         if trainer.get("enable_progress_bar") is not False:
             callbacks = list(trainer.get("callbacks") or [])
             if not any("ProgressBar" in str(getattr(c, "class_path", "")) for c in callbacks):

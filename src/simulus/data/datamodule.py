@@ -3,6 +3,8 @@ the per-epoch iterator of phase-tagged batches that Lightning trains on."""
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Iterator, Protocol
 
 import lightning.pytorch as pl
@@ -108,7 +110,8 @@ class ReplayDataModule(pl.LightningDataModule):
         self.buffer: ReplayBuffer | None = None
         self.plan: EpochPlan | None = None
         self.segment_lengths: dict[str, int] = {}
-        self.env_steps = 0
+        self.env_steps = 0  # global: all ranks together (the budget the schedule counts)
+        self.local_env_steps = 0  # this rank's share
         self.episodes = 0
 
     @property
@@ -122,6 +125,12 @@ class ReplayDataModule(pl.LightningDataModule):
     @property
     def world_size(self) -> int:
         return self.trainer.world_size if self.trainer is not None else 1
+
+    def share(self, total: int, rank: int | None = None) -> int:
+        """This rank's share of a global quantity (env steps, batch size, episodes):
+        ``total // world_size``, the remainder going to the first ranks."""
+        rank = self.rank if rank is None else rank
+        return total // self.world_size + int(rank < total % self.world_size)
 
     def make_env(self, train: bool = True, seed: int | None = None):
         return make_env(self.env_cfg, train=train, seed=seed)
@@ -141,8 +150,11 @@ class ReplayDataModule(pl.LightningDataModule):
 
     # --------------------------------------------------------------- the loop
     def collect(self, policy: Policy, steps: int) -> list[tuple[float, int]]:
-        finished = self.collector.collect(policy, steps)
+        """Collect this rank's share of ``steps`` (a global count)."""
+        local = self.share(steps)
+        finished = self.collector.collect(policy, local)
         self.env_steps += steps
+        self.local_env_steps += local
         self.episodes += len(finished)
         return finished
 
@@ -155,7 +167,8 @@ class ReplayDataModule(pl.LightningDataModule):
 
     def on_before_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         if batch.get("phase") in ("tokenizer", "world_model", "controller") and "batch_size" in batch:
-            return self.sample(batch["phase"], batch["batch_size"], self.segment_lengths)
+            # the schedule's batch sizes are global: each rank samples its share of its own shard
+            return self.sample(batch["phase"], max(1, self.share(batch["batch_size"])), self.segment_lengths)
         return batch
 
     def sample(self, phase: str, batch_size: int, lengths: dict[str, int]) -> dict:
@@ -175,13 +188,50 @@ class ReplayDataModule(pl.LightningDataModule):
         return DataLoader([{"phase": "evaluate"}], batch_size=None)
 
     # ------------------------------------------------------------ checkpoints
+    def shard_path(self, rank: int | None = None) -> Path:
+        """Where rank ``rank`` keeps its replay-buffer shard under multi-process training."""
+        root = Path(self.trainer.default_root_dir) if self.trainer is not None else Path(".")
+        return root / "replay" / f"rank{self.rank if rank is None else rank}.pt"
+
+    def _local_state(self) -> dict:
+        return {"buffer": self.buffer.state_dict(), "local_env_steps": self.local_env_steps, "episodes": self.episodes}
+
     def state_dict(self) -> dict:
-        return {"buffer": self.buffer.state_dict(), "env_steps": self.env_steps, "episodes": self.episodes}
+        """Saved in every checkpoint. One process: the buffer is inside the checkpoint.
+        Several: Lightning writes the checkpoint from rank 0 only, so each rank writes
+        its own shard next to it (``<run>/replay/rank<r>.pt``) and the checkpoint
+        records how many there are."""
+        state = {"env_steps": self.env_steps, "world_size": self.world_size}
+        if self.world_size == 1:
+            return {**state, **self._local_state()}
+        path = self.shard_path()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save(self._local_state(), tmp)
+        os.replace(tmp, path)
+        return {**state, "shards": [str(self.shard_path(r).resolve()) for r in range(self.world_size)]}
 
     def load_state_dict(self, state: dict) -> None:
         self.setup()
-        self.buffer.load_state_dict(state["buffer"])
+        saved_world = int(state.get("world_size", 1))
+        if saved_world != self.world_size:
+            raise RuntimeError(
+                f"this checkpoint was written by {saved_world} process(es), each with its own replay-buffer shard; "
+                f"resume it with the same number of processes (--trainer.devices x --trainer.num_nodes = {saved_world}), "
+                f"not {self.world_size}")
+        if "shards" in state:
+            path = Path(state["shards"][self.rank])
+            if not path.exists():  # the run directory moved: look in this run's own
+                path = self.shard_path()
+            if not path.exists():
+                raise FileNotFoundError(f"replay-buffer shard {path} of rank {self.rank} is missing; it is written next "
+                                        "to the checkpoint at every save and is needed to resume")
+            local = torch.load(path, weights_only=True)
+        else:
+            local = state
+        self.buffer.load_state_dict(local["buffer"])
         # The environment cannot resume mid-episode: the stored open episode ends here.
         self.buffer.end_episode()
         self.env_steps = int(state["env_steps"])
-        self.episodes = int(state["episodes"])
+        self.local_env_steps = int(local.get("local_env_steps", self.env_steps))
+        self.episodes = int(local["episodes"])

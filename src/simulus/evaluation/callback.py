@@ -8,6 +8,7 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 import numpy as np
+import torch
 import yaml
 
 from .evaluator import run_episodes
@@ -42,10 +43,17 @@ class EvaluationCallback(pl.Callback):
 
     # ----------------------------------------------------------- evaluation
     def evaluate(self, trainer: pl.Trainer, agent, episodes: int, seed_offset: int) -> list[float]:
+        """``episodes`` test episodes in all, split over the ranks and gathered (every
+        rank gets the full list, in rank order)."""
         dm = trainer.datamodule
-        base = 1_000_003 * (dm.seed + 1) + seed_offset
-        return run_episodes(agent, lambda s: dm.make_env(train=False, seed=s), episodes, self.num_envs,
-                            self.temperature, seed=base, max_steps=self.max_episode_steps)
+        base = 1_000_003 * (dm.seed + 1) + seed_offset + 10_007 * dm.rank
+        local = run_episodes(agent, lambda s: dm.make_env(train=False, seed=s), dm.share(episodes), self.num_envs,
+                             self.temperature, seed=base, max_steps=self.max_episode_steps)
+        if trainer.world_size == 1 or not torch.distributed.is_initialized():
+            return local
+        gathered: list[list[float]] = [None] * trainer.world_size  # type: ignore[list-item]
+        torch.distributed.all_gather_object(gathered, local)
+        return [r for part in gathered for r in part]
 
     def on_fit_start(self, trainer, pl_module) -> None:
         self._t0 = time.time()

@@ -52,10 +52,18 @@ class ControllerModule(pl.LightningModule):
         ro = self.rollout(batch)
         w_int = self.imagination.reward_intrinsic if self.imagination.intrinsic else 0.0
         rewards = ro.rewards(self.imagination.reward_extrinsic, w_int)
-        out = self.net.loss(ro.logits, ro.actions, ro.value_logits, rewards, ro.dones, critic_only=critic_only)
+        out = self.net.loss(ro.logits, ro.actions, ro.value_logits, rewards, ro.dones, critic_only=critic_only,
+                            gather=self.gather_returns)
         out.logs.update(intrinsic_reward=ro.intrinsic.mean(), extrinsic_reward=ro.extrinsic.mean(),
                         done_prob=ro.done_prob.mean())
         return out, ro
+
+    def gather_returns(self, returns: torch.Tensor) -> torch.Tensor:
+        """All ranks' lambda-returns, so the return-percentile scale is the same everywhere."""
+        trainer = self._trainer
+        if trainer is None or trainer.world_size == 1:
+            return returns
+        return self.all_gather(returns.detach()).flatten(0, 1)
 
     def training_step(self, batch: dict, batch_idx: int = 0):
         out, _ = self.compute_loss(batch)

@@ -204,7 +204,7 @@ class Controller(nn.Module):
         return lp, ent
 
     def loss(self, logits: torch.Tensor, actions: torch.Tensor, value_logits: torch.Tensor, rewards: torch.Tensor,
-             dones: torch.Tensor, critic_only: bool = False) -> ControllerOutput:
+             dones: torch.Tensor, critic_only: bool = False, gather=None) -> ControllerOutput:
         """Actor-critic loss over an imagined rollout.
 
         logits: (B, H, ...) policy logits at o_0..o_(H-1); actions: (B, H, ...) sampled
@@ -215,7 +215,7 @@ class Controller(nn.Module):
         alive = torch.cat([torch.ones_like(dones[:, :1]), torch.cumprod(1 - dones.float(), 1)[:, :-1]], 1)
         weight_sum = alive.sum().clamp_min(1.0)
         critic_loss = (self.value_fn.loss(value_logits[:, :-1], returns) * alive).sum() / weight_sum
-        scale = torch.clamp(self.return_scale.update(returns), min=1.0)
+        scale = torch.clamp(self.return_scale.update(returns if gather is None else gather(returns)), min=1.0)
         logp, entropy = self.log_prob_entropy(logits, actions)
         advantage = ((returns - values[:, :-1]) / scale).detach()
         policy_loss = -(logp * advantage * alive).sum() / weight_sum
