@@ -45,6 +45,8 @@ def test_fit_runs_all_phases(tmp_path, env_id):
 
 def test_resume_continues_buffer_and_counters(tmp_path):
     first = fit(tmp_path, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4")
+    ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
+    assert ckpts == ["epoch=1-step=8.ckpt", "last.ckpt"]  # one checkpoint kept, last.ckpt links to it
     assert len(first.datamodule.buffer) == 80
     saved_obs = first.datamodule.buffer.data["obs/vector"][:80].copy()
     resumed = fit(tmp_path, "--trainer.max_epochs", "3", "--model.schedule.collection_epochs", "4",

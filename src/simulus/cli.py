@@ -77,7 +77,9 @@ class SimulusCLI(LightningCLI):
         kwargs.setdefault("save_config_kwargs", {"overwrite": True})
         kwargs.setdefault("seed_everything_default", 0)
         defaults = kwargs.setdefault("trainer_defaults", {})
-        defaults.setdefault("callbacks", [ModelCheckpoint(save_last=True, save_top_k=0, every_n_epochs=1)])
+        # Every epoch: the newest checkpoint (model, optimisers, replay buffer, counters)
+        # replaces the previous one, and checkpoints/last.ckpt links to it.
+        defaults.setdefault("callbacks", [ModelCheckpoint(save_last="link", save_top_k=1, every_n_epochs=1)])
         defaults.setdefault("num_sanity_val_steps", 0)
         super().__init__(SimulusAgent, ReplayDataModule, *args, **kwargs)
 
