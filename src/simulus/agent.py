@@ -136,6 +136,8 @@ class SimulusAgent(pl.LightningModule):
                                             nets.action_tokenizer)
         self.controller = ControllerModule(nets.controller, self.optim_cfg.controller, self.imagination,
                                            nets.tokenizer, nets.world_model, nets.action_tokenizer)
+        if self._trainer is not None:  # the child modules were created after the trainer was attached
+            self.trainer = self._trainer
         self._built = True
 
     def setup(self, stage: str) -> None:
@@ -177,7 +179,8 @@ class SimulusAgent(pl.LightningModule):
         for ret, length in finished:
             self.episode_return.update(ret)
             self.episode_length.update(length)
-        if self.episode_return.update_count:
+        # under several processes every rank must log (the metric syncs over all of them)
+        if self.episode_return.update_count or self.trainer.world_size > 1:
             self.log("train/episode_return", self.episode_return, on_step=False, on_epoch=True)
             self.log("train/episode_length", self.episode_length, on_step=False, on_epoch=True)
         # env_steps is global (all ranks); the buffer size is this rank's shard

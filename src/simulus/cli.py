@@ -76,6 +76,8 @@ class SimulusCLI(LightningCLI):
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("save_config_kwargs", {"overwrite": True})
         kwargs.setdefault("seed_everything_default", 0)
+        # each module has its own optimiser settings (model.optim); no --optimizer
+        kwargs.setdefault("auto_configure_optimizers", False)
         defaults = kwargs.setdefault("trainer_defaults", {})
         # Every epoch: the newest checkpoint (model, optimisers, replay buffer, counters)
         # replaces the previous one, and checkpoints/last.ckpt links to it.

@@ -86,10 +86,10 @@ class EvaluationCallback(pl.Callback):
         return Path(trainer.log_dir or trainer.default_root_dir)
 
     def write(self, trainer, pl_module) -> Path | None:
+        run_dir = self.run_dir(trainer)  # every rank: trainer.log_dir is a collective under DDP
         if not trainer.is_global_zero or self.final_returns is None:
             return None
         dm = trainer.datamodule
-        run_dir = self.run_dir(trainer)
         config_file = run_dir / "config.yaml"
         config = yaml.safe_load(config_file.read_text()) if config_file.exists() else dict(pl_module.hparams)
         return write_result(run_dir, benchmark=dm.benchmark, env_id=dm.env_cfg.id, seed=int(dm.seed),

@@ -1,0 +1,69 @@
+"""Multi-process training: 2 CPU processes (gloo) with Lightning's DDP, run in a
+subprocess so the pytest process stays clean."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = str(ROOT / "configs" / "tiny.yaml")
+
+
+def run_fit(run_dir: Path, *extra, devices=2, check=True):
+    probe = run_dir / "probe"
+    cmd = [sys.executable, "-m", "simulus.cli", "fit", "--config", TINY, "--trainer.default_root_dir", str(run_dir),
+           "--trainer.accelerator", "cpu", "--trainer.devices", str(devices),
+           "--trainer.callbacks+=ddp_probe.DDPProbe", f"--trainer.callbacks.out_dir={probe}", *extra]
+    if devices > 1:
+        cmd += ["--trainer.strategy", "ddp"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "tests" / "helpers"), os.environ.get("PYTHONPATH", "")]),
+           "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    if check and proc.returncode:
+        raise AssertionError(f"simulus fit failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    probes = sorted(probe.glob("probe_rank*.json")) if probe.exists() else []
+    return proc, [json.loads(p.read_text()) for p in probes]
+
+
+@pytest.fixture(scope="module")
+def two_ranks(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ddp")
+    _, probes = run_fit(root / "ddp", "--model.schedule.collection_epochs", "4")
+    return root, probes
+
+
+def test_ddp_ranks_agree_and_share_the_budget(two_ranks):
+    _, probes = two_ranks
+    assert [p["rank"] for p in probes] == [0, 1] and all(p["world_size"] == 2 for p in probes)
+    # gradients are all-reduced: the same parameters on both ranks
+    assert probes[0]["params"] == probes[1]["params"]
+    # each rank collected half of the global 2 x 40 steps, in its own environment (seed + rank)
+    assert [p["local_env_steps"] for p in probes] == [40, 40] and [p["buffer"] for p in probes] == [40, 40]
+    assert probes[0]["first_obs"] != probes[1]["first_obs"]
+    # the global counter is the single-process run's
+    assert all(p["env_steps"] == 80 for p in probes)
+    # the return-percentile scale is computed from all ranks' returns
+    assert probes[0]["return_scale"] == probes[1]["return_scale"] and len(probes[0]["return_scale"]) == 4
+
+
+def test_ddp_resume_restores_each_rank_shard(two_ranks):
+    root, before = two_ranks
+    run = root / "ddp"
+    assert sorted(p.name for p in (run / "replay").iterdir()) == ["rank0.pt", "rank1.pt"]
+    _, after = run_fit(run, "--model.schedule.collection_epochs", "4", "--trainer.max_epochs", "3", "--ckpt_path", "last")
+    assert [p["buffer"] for p in after] == [60, 60] and all(p["env_steps"] == 120 for p in after)
+    # each rank got its own shard back (its first stored observation is unchanged)
+    assert [p["first_obs"] for p in after] == [p["first_obs"] for p in before]
+    assert after[0]["params"] == after[1]["params"]
+
+
+def test_resuming_with_another_world_size_is_a_clear_error(two_ranks):
+    root, _ = two_ranks
+    proc, _ = run_fit(root / "ddp", "--model.schedule.collection_epochs", "4", "--trainer.max_epochs", "4",
+                      "--ckpt_path", "last", devices=1, check=False)
+    assert proc.returncode != 0
+    assert "written by 2 process(es)" in proc.stderr
