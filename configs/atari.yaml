@@ -13,6 +13,8 @@ trainer:
   callbacks:
     - class_path: simulus.evaluation.callback.EvaluationCallback
       init_args: {every_n_epochs: 20, episodes: 8, final_episodes: 100, num_envs: 8, temperature: 0.5}
+    - class_path: simulus.evaluation.rliable_callback.RliableCallback
+      init_args: {runs_root: runs/atari, benchmark: atari, reps: 2000}
     - class_path: simulus.visualize.ImageLoggingCallback
       init_args: {every_n_epochs: 20, frames: 8, rollouts: 2, rollout_steps: 10}
 data:

@@ -12,6 +12,8 @@ trainer:
   callbacks:
     - class_path: simulus.evaluation.callback.EvaluationCallback
       init_args: {every_n_epochs: 500, episodes: 8, final_episodes: 100, num_envs: 8, temperature: 0.5}
+    - class_path: simulus.evaluation.rliable_callback.RliableCallback
+      init_args: {runs_root: runs/craftax, benchmark: craftax, reps: 2000}
 data:
   env:
     id: Craftax-Symbolic-v1

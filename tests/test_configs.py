@@ -61,3 +61,28 @@ def test_paper_schedules():
     assert dmc.total_env_steps == 500_000
     assert dmc.plan(20, tokenizer_trainable=False).critic_only and not dmc.plan(25, tokenizer_trainable=False).critic_only
     assert _agent("craftax.yaml").schedule.total_env_steps == 1_000_000
+
+
+@pytest.mark.parametrize("ablation,check", [
+    ("no_intrinsic.yaml", lambda a, d: a.imagination.intrinsic is False),
+    ("no_prioritized.yaml", lambda a, d: d.priority.enabled is False),
+    ("no_rac.yaml", lambda a, d: not a.world_model_cfg.reward.classification and not a.controller_cfg.critic.classification),
+])
+def test_ablation_configs_override_a_benchmark_config(ablation, check):
+    cli = SimulusCLI(args=["--config", str(ROOT / "configs" / "atari.yaml"),
+                           "--config", str(ROOT / "configs" / "ablations" / ablation)], run=False)
+    assert check(cli.model, cli.datamodule)
+    assert cli.model.variant.startswith("Simulus (no")
+    # everything else is the benchmark's
+    assert cli.model.world_model_cfg.retnet.num_layers == 10 and cli.model.schedule.collection_epochs == 500
+
+
+def test_no_rac_ablation_trains(tmp_path):
+    from simulus.nn.hl_gauss import SymlogMSE
+
+    cli = SimulusCLI(args=["fit", "--config", str(ROOT / "configs" / "tiny.yaml"), "--config",
+                           str(ROOT / "configs" / "ablations" / "no_rac.yaml"), "--trainer.default_root_dir", str(tmp_path)])
+    assert isinstance(cli.model.world_model.net.regression, SymlogMSE)
+    assert isinstance(cli.model.controller.net.value_fn, SymlogMSE)
+    import json
+    assert json.loads((tmp_path / "results.json").read_text())["variant"] == "Simulus (no RaC)"

@@ -101,7 +101,9 @@ class SimulusAgent(pl.LightningModule):
 
     def __init__(self, schedule: Schedule | None = None, tokenizer: TokenizerConfig | None = None,
                  world_model: WorldModelConfig | None = None, controller: ControllerConfig | None = None,
-                 imagination: ImaginationConfig | None = None, optim: OptimizersConfig | None = None):
+                 imagination: ImaginationConfig | None = None, optim: OptimizersConfig | None = None,
+                 variant: str = "Simulus (this repo)"):
+        """``variant`` names this configuration in reports (ablations set their own)."""
         super().__init__()
         self.save_hyperparameters()
         self.schedule = schedule or Schedule()
@@ -110,6 +112,7 @@ class SimulusAgent(pl.LightningModule):
         self.controller_cfg = controller or ControllerConfig()
         self.imagination = imagination or ImaginationConfig()
         self.optim_cfg = optim or OptimizersConfig()
+        self.variant = variant
         self.automatic_optimization = False
         self.current_phase = "setup"
         self._built = False

@@ -22,13 +22,13 @@ class EvaluationCallback(pl.Callback):
       final_episodes: episodes of the final evaluation (the run's score).
       num_envs: test environments run in lockstep.
       temperature: action temperature at test time (the paper: 0.5).
-      variant: method name in reports (ablations set their own).
+      variant: method name in reports; by default the model's ``variant``.
       max_episode_steps: optional cap per test episode (the environments' own
         limits apply regardless).
     """
 
     def __init__(self, every_n_epochs: int = 20, episodes: int = 8, final_episodes: int = 100, num_envs: int = 8,
-                 temperature: float = 0.5, variant: str = DEFAULT_VARIANT, max_episode_steps: int | None = None):
+                 temperature: float = 0.5, variant: str | None = None, max_episode_steps: int | None = None):
         self.every_n_epochs = every_n_epochs
         self.episodes = episodes
         self.final_episodes = final_episodes
@@ -93,7 +93,7 @@ class EvaluationCallback(pl.Callback):
         config_file = run_dir / "config.yaml"
         config = yaml.safe_load(config_file.read_text()) if config_file.exists() else dict(pl_module.hparams)
         return write_result(run_dir, benchmark=dm.benchmark, env_id=dm.env_cfg.id, seed=int(dm.seed),
-                            variant=self.variant, env_steps=int(dm.env_steps), final_returns=self.final_returns,
+                            variant=self.variant or getattr(pl_module, "variant", DEFAULT_VARIANT), env_steps=int(dm.env_steps), final_returns=self.final_returns,
                             eval_curve=self.curve, wall_time_s=float(time.time() - self._t0), config=config)
 
     # ------------------------------------------------------------ checkpoints
