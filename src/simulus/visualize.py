@@ -11,6 +11,22 @@ import lightning.pytorch as pl
 import torch
 
 
+def load_run(config: str, checkpoint: str, *overrides: str):
+    """The agent and replay DataModule of a checkpoint, ready for inspection:
+    networks and replay buffer restored, in eval mode, on the CPU."""
+    from .cli import SimulusCLI
+
+    cli = SimulusCLI(args=["--config", config, "--trainer.logger", "false", *overrides], run=False)
+    agent, dm = cli.model, cli.datamodule
+    dm.setup()
+    agent.build(dm.obs_spec, dm.action_spec)
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    agent.load_state_dict(state["state_dict"])
+    dm.load_state_dict(state[type(dm).__qualname__])
+    agent.eval()
+    return agent, dm
+
+
 @torch.no_grad()
 def reconstruct(agent, frames: torch.Tensor) -> torch.Tensor:
     """Frames (N, H, W, 3) uint8 -> their tokenizer reconstructions (N, H, W, 3) in [0, 1]."""
