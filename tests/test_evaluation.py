@@ -89,3 +89,10 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="bad.ckpt is corrupt or not a PyTorch checkpoint"):
         SimulusCLI(args=["test", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "r"), "--ckpt_path", str(bad)])
+
+
+def test_simulus_validate_runs_a_short_evaluation(trained, tmp_path):
+    _, run = trained
+    cli = SimulusCLI(args=["validate", "--config", TINY, "--trainer.default_root_dir", str(tmp_path),
+                           "--ckpt_path", str(run / "checkpoints" / "last.ckpt")])
+    assert "val/mean_return" in cli.trainer.callback_metrics

@@ -226,6 +226,14 @@ class SimulusAgent(pl.LightningModule):
         found = [cb for cb in self.trainer.callbacks if isinstance(cb, EvaluationCallback)]
         return found[0] if found else EvaluationCallback()
 
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        """``simulus validate --ckpt_path ...``: a short evaluation (the callback's
+        periodic number of episodes), logged as ``val/mean_return``."""
+        self.current_phase = "evaluate"
+        cb = self.evaluation_callback()
+        returns = cb.evaluate(self.trainer, self, cb.episodes, seed_offset=-1)
+        self.log("val/mean_return", float(np.mean(returns)), batch_size=1)
+
     def test_step(self, batch: dict, batch_idx: int) -> None:
         """``simulus test --ckpt_path ...``: the final evaluation alone, with test-time wrappers."""
         self.current_phase = "evaluate"

@@ -187,6 +187,12 @@ class ReplayDataModule(pl.LightningDataModule):
         """One tag: the test step runs the whole final evaluation."""
         return DataLoader([{"phase": "evaluate"}], batch_size=None)
 
+    def val_dataloader(self) -> DataLoader:
+        """``simulus validate``: one tag for a short evaluation. During ``fit`` the
+        EvaluationCallback evaluates on its own schedule, so fit gets no batches."""
+        fitting = self.trainer is not None and self.trainer.state.fn == "fit"
+        return DataLoader([] if fitting else [{"phase": "evaluate"}], batch_size=None)
+
     # ------------------------------------------------------------ checkpoints
     def shard_path(self, rank: int | None = None) -> Path:
         """Where rank ``rank`` keeps its replay-buffer shard under multi-process training."""
