@@ -67,19 +67,23 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--chunk-blocks", type=int, default=5)
     p.add_argument("--batch", type=int, default=0, help="override the preset batch size")
+    p.add_argument("--checkpointing", action="store_true",
+                   help="activation checkpointing per layer (recompute in backward: less memory, more compute)")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     layout_kw, net_kw, batch, blocks = PRESETS[args.benchmark]
     batch = args.batch or batch
     layout = TokenLayout(**layout_kw)
-    model = WorldModel(layout, WorldModelConfig(retnet=RetNetConfig(chunk_blocks=args.chunk_blocks, **net_kw)))
+    model = WorldModel(layout, WorldModelConfig(retnet=RetNetConfig(
+        chunk_blocks=args.chunk_blocks, activation_checkpointing=args.checkpointing, **net_kw)))
     n_params = sum(p.numel() for p in model.parameters())
     opt = torch.optim.AdamW(model.parameters(), lr=2e-4)
     data = make_batch(layout, batch, blocks, net_kw["d_model"])
     tokens = layout.tokens_per_block
     print(f"{args.benchmark}: {n_params:,} parameters, batch {batch} x {blocks} blocks x {tokens} tokens, "
-          f"{torch.get_num_threads()} threads, chunk {args.chunk_blocks} blocks")
+          f"{torch.get_num_threads()} threads, chunk {args.chunk_blocks} blocks, "
+          f"activation checkpointing {'on' if args.checkpointing else 'off'}")
     fp32 = time_steps(model, opt, data, args.steps, bf16=False)
     print(f"fp32: {fp32:.2f} s/step")
     bf16 = time_steps(model, opt, data, args.steps, bf16=True)
@@ -87,7 +91,7 @@ def main() -> None:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     print(json.dumps({"benchmark": args.benchmark, "parameters": n_params, "batch": batch, "blocks": blocks,
                       "tokens_per_block": tokens, "threads": torch.get_num_threads(), "chunk_blocks": args.chunk_blocks,
-                      "fp32_s_per_step": round(fp32, 3), "bf16_s_per_step": round(bf16, 3), "peak_rss_gb": round(rss, 3)}))
+                      "activation_checkpointing": args.checkpointing, "fp32_s_per_step": round(fp32, 3), "bf16_s_per_step": round(bf16, 3), "peak_rss_gb": round(rss, 3)}))
 
 
 if __name__ == "__main__":
