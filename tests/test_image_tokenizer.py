@@ -371,3 +371,18 @@ def test_fetch_script_verifies_local_files(tmp_path, lpips, no_weights_anywhere,
         script.main(["--dir", str(folder)])
     monkeypatch.setattr(script, "VGG16_SHA256_PREFIX", script.sha256_of(folder / VGG16_FILENAME)[:8])
     assert script.main(["--dir", str(folder)]) == 0
+
+
+def test_multimodal_image_encoding_in_chunks_matches_one_batch():
+    from simulus.nn.tokenizers.multimodal import MultiModalTokenizer, TokenizerConfig
+    from simulus.spec import ModalitySpec, ObsSpec
+
+    torch.manual_seed(0)
+    spec = ObsSpec((ModalitySpec("image", (64, 64, 3)),))
+    cfg = TokenizerConfig(image={"base_channels": 8, "embed_dim": 16, "codebook_size": 32, "perceptual_weight": 0.0},
+                          encode_chunk=5)
+    tok = MultiModalTokenizer(spec, cfg).eval()
+    frames = torch.randint(0, 256, (3, 4, 64, 64, 3), dtype=torch.uint8)
+    chunked = tok.encode({"image": frames})["image"]
+    assert chunked.shape == (3, 4, 64)
+    torch.testing.assert_close(chunked, tok.tokenizers["image"].encode(frames))

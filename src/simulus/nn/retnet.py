@@ -143,6 +143,7 @@ def block_states(k, v, log_eta, tokens_per_block: int, state=None):
 def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None):
     """Chunkwise retention, any chunk length. Returns (out (B, H, N, dv), final state)."""
     b, h, n, dk = q.shape
+    chunk = min(chunk, n)  # a short input (one imagination block) is one chunk, not a padded one
     n_chunks = -(-n // chunk)
     pad = n_chunks * chunk - n
     if pad:

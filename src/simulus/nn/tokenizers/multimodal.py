@@ -23,6 +23,9 @@ class TokenizerConfig:
     image: dict[str, Any] = field(default_factory=dict)
     vector_outer: float = 6.0
     vector_points_per_segment: int = 32
+    # Frames the image encoder tokenizes at once when it only infers (bounds the
+    # memory of tokenizing e.g. 128 segments x 22 frames for the controller).
+    encode_chunk: int = 256
 
 
 def build_modality_tokenizer(spec: ModalitySpec, cfg: TokenizerConfig) -> ModalityTokenizer:
@@ -49,6 +52,7 @@ class MultiModalTokenizer(nn.Module):
         super().__init__()
         cfg = cfg or TokenizerConfig()
         self.obs_spec = obs_spec
+        self.encode_chunk = cfg.encode_chunk
         self.tokenizers = nn.ModuleDict({m.kind: build_modality_tokenizer(m, cfg) for m in obs_spec.modalities})
 
     @property
@@ -84,7 +88,17 @@ class MultiModalTokenizer(nn.Module):
         missing = [k for k in self.kinds if k not in obs]
         if missing:
             raise KeyError(f"observation lacks modalities {missing}; has {sorted(obs)}")
-        return {k: self.tokenizers[k].encode(obs[k]) for k in self.kinds}
+        return {k: self._encode(k, obs[k]) for k in self.kinds}
+
+    def _encode(self, kind: str, x: torch.Tensor) -> torch.Tensor:
+        tok = self.tokenizers[kind]
+        if kind != "image":
+            return tok.encode(x)
+        frames = x.reshape(-1, *x.shape[-3:])
+        if frames.shape[0] <= self.encode_chunk:
+            return tok.encode(x)
+        out = torch.cat([tok.encode(part) for part in frames.split(self.encode_chunk)])
+        return out.view(*x.shape[:-3], -1)
 
     @torch.no_grad()
     def decode(self, tokens: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
