@@ -65,7 +65,7 @@ def main() -> None:
     p.add_argument("--benchmark", choices=sorted(PRESETS), default="atari")
     p.add_argument("--steps", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    p.add_argument("--chunk-blocks", type=int, default=5)
+    p.add_argument("--chunk-blocks", type=int, default=1)
     p.add_argument("--batch", type=int, default=0, help="override the preset batch size")
     p.add_argument("--checkpointing", action="store_true",
                    help="activation checkpointing per layer (recompute in backward: less memory, more compute)")

@@ -37,7 +37,7 @@ model:
       ffn_mult: 4
       dropout: 0.1
       decay_blocks: [8.0, 40.0]
-      chunk_blocks: 5
+      chunk_blocks: 1   # exact for any value (tests); 1 block is the fastest on CPU
       activation_checkpointing: false
     ensemble_size: 4
     reward: {num_bins: 128, low: -15.0, high: 15.0, sigma_ratio: 0.75, classification: true}

@@ -32,7 +32,7 @@ model:
       num_heads: 2
       dropout: 0.1
       decay_blocks: [4.0, 16.0]
-      chunk_blocks: 5
+      chunk_blocks: 1   # exact for any value (tests); 1 block is the fastest on CPU
     ensemble_size: 4
     context: 2
     segment_blocks: 10

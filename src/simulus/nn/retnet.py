@@ -43,8 +43,10 @@ class RetNetConfig:
     dropout: float = 0.1
     # Retention memory of the fastest and slowest head, in blocks (SPEC 3).
     decay_blocks: tuple[float, float] = (4.0, 16.0)
-    # Training-time chunk length in blocks; the result does not depend on it.
-    chunk_blocks: int = 5
+    # Training-time chunk length in blocks; the result does not depend on it (the
+    # tests prove every chunk length equal to the recurrence). The reference used
+    # 5; 1 is about 10% faster and smaller here (benchmarks/wm_step.py).
+    chunk_blocks: int = 1
     # Recompute each layer in the backward pass instead of storing its
     # activations: about a third more compute for a fraction of the memory.
     activation_checkpointing: bool = False

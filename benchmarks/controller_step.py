@@ -1,0 +1,112 @@
+"""Time one controller training step in imagination at the Atari size.
+
+One step = sample-shaped batch of 128 segments of 22 real frames (burn-in 20 +
+context 2), tokenize every frame with the VQ-VAE encoder, burn in the LSTM,
+prime the world model (10 layers, d=256) with the context, imagine 10 steps
+(each: one block through the world model, one POP call predicting the next 64
+image tokens, reward, termination and the ensemble's JSD), then the actor-critic
+loss, backward and AdamW on the controller. Random weights: the cost does not
+depend on them.
+
+    python benchmarks/controller_step.py [--batch 128] [--steps 2] [--threads 2]
+
+Prints readable lines and, as the LAST line, one JSON object with
+``fp32_s_per_step``, ``bf16_s_per_step``, ``peak_rss_gb`` and the share of the
+step spent tokenizing and imagining.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+from contextlib import contextmanager
+
+import torch
+
+from simulus.modules.controller import ControllerModule, ImaginationConfig
+from simulus.nn import imagination
+from simulus.nn.controller import ControllerConfig
+from simulus.nn.factory import build_networks
+from simulus.nn.retnet import RetNetConfig
+from simulus.nn.tokenizers.multimodal import TokenizerConfig
+from simulus.nn.world_model import WorldModelConfig
+from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
+
+
+@contextmanager
+def timed(acc: dict, key: str):
+    t0 = time.perf_counter()
+    yield
+    acc[key] = acc.get(key, 0.0) + time.perf_counter() - t0
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--burn-in", type=int, default=20)
+    p.add_argument("--horizon", type=int, default=10)
+    p.add_argument("--steps", type=int, default=2, help="timed steps per precision after one warm-up")
+    p.add_argument("--threads", type=int, default=0)
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    nets = build_networks(ObsSpec((ModalitySpec("image", (64, 64, 3)),)), ActionSpec("discrete", 6),
+                          TokenizerConfig(image={"perceptual_weight": 0.0}),
+                          WorldModelConfig(retnet=RetNetConfig(d_model=256, num_layers=10, num_heads=4, decay_blocks=(4, 16))),
+                          ControllerConfig())
+    module = ControllerModule(nets.controller, None, ImaginationConfig(horizon=args.horizon, burn_in=args.burn_in),
+                              nets.tokenizer, nets.world_model, nets.action_tokenizer)
+    opt = torch.optim.AdamW(nets.controller.parameters(), lr=2e-4, weight_decay=0.01)
+    L = args.burn_in + nets.world_model.cfg.context
+    batch = {"obs": {"image": torch.randint(0, 256, (args.batch, L, 64, 64, 3), dtype=torch.uint8)},
+             "actions": torch.randint(0, 6, (args.batch, L)), "mask": torch.ones(args.batch, L)}
+
+    # split the time: tokenization (encoder) vs. world-model imagination steps
+    parts: dict[str, float] = {}
+    enc, step = nets.tokenizer.encode, nets.world_model.step
+
+    def encode(obs):
+        with timed(parts, "tokenize"):
+            return enc(obs)
+
+    def wm_step(*a, **k):
+        with timed(parts, "imagine_wm"):
+            return step(*a, **k)
+
+    nets.tokenizer.encode, nets.world_model.step = encode, wm_step
+
+    def one(bf16: bool) -> float:
+        t0 = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out, _ = module.compute_loss(batch)
+        opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        torch.nn.utils.clip_grad_norm_(nets.controller.parameters(), 3.0)
+        opt.step()
+        return time.perf_counter() - t0
+
+    n_params = sum(q.numel() for q in nets.controller.parameters())
+    print(f"controller {n_params:,} parameters; batch {args.batch} x {L} frames, horizon {args.horizon}, "
+          f"{torch.get_num_threads()} threads")
+    results = {}
+    for name, bf16 in (("fp32", False), ("bf16", True)):
+        one(bf16)  # warm-up
+        parts.clear()
+        times = [one(bf16) for _ in range(args.steps)]
+        results[name] = sum(times) / len(times)
+        share = {k: round(v / sum(times), 3) for k, v in parts.items()}
+        results[f"{name}_share"] = share
+        print(f"{name}: {results[name]:.2f} s/step (tokenize {share.get('tokenize', 0):.0%}, "
+              f"world-model imagination {share.get('imagine_wm', 0):.0%})")
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    print(json.dumps({"benchmark": "controller_step", "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
+                      "threads": torch.get_num_threads(), "fp32_s_per_step": round(results["fp32"], 3),
+                      "bf16_s_per_step": round(results["bf16"], 3), "fp32_share": results["fp32_share"],
+                      "bf16_share": results["bf16_share"], "peak_rss_gb": round(rss, 3)}))
+
+
+if __name__ == "__main__":
+    main()
