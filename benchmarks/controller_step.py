@@ -49,6 +49,9 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--steps", type=int, default=2, help="timed steps per precision after one warm-up")
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--cached-tokens", action="store_true",
+                   help="frames already tokenized (the replay buffer's token cache in steady state: a frame is "
+                        "encoded once per tokenizer version, not once per sample)")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -64,13 +67,16 @@ def main() -> None:
     batch = {"obs": {"image": torch.randint(0, 256, (args.batch, L, 64, 64, 3), dtype=torch.uint8)},
              "actions": torch.randint(0, 6, (args.batch, L)), "mask": torch.ones(args.batch, L)}
 
+    if args.cached_tokens:
+        batch["obs_tokens"] = {"image": nets.tokenizer.encode(batch["obs"])["image"]}
+
     # split the time: tokenization (encoder) vs. world-model imagination steps
     parts: dict[str, float] = {}
     enc, step = nets.tokenizer.encode, nets.world_model.step
 
-    def encode(obs):
+    def encode(obs, cached=None):
         with timed(parts, "tokenize"):
-            return enc(obs)
+            return enc(obs, cached)
 
     def wm_step(*a, **k):
         with timed(parts, "imagine_wm"):
@@ -102,7 +108,7 @@ def main() -> None:
         print(f"{name}: {results[name]:.2f} s/step (tokenize {share.get('tokenize', 0):.0%}, "
               f"world-model imagination {share.get('imagine_wm', 0):.0%})")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    print(json.dumps({"benchmark": "controller_step", "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
+    print(json.dumps({"benchmark": "controller_step", "cached_tokens": args.cached_tokens, "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
                       "threads": torch.get_num_threads(), "fp32_s_per_step": round(results["fp32"], 3),
                       "bf16_s_per_step": round(results["bf16"], 3), "fp32_share": results["fp32_share"],
                       "bf16_share": results["bf16_share"], "peak_rss_gb": round(rss, 3)}))

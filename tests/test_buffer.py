@@ -120,3 +120,47 @@ def test_empty_buffer_sampling_is_a_clear_error():
     buf = ReplayBuffer(SPEC, ActionSpec("discrete", 2))
     with pytest.raises(RuntimeError, match="empty"):
         buf.sample_frames(2)
+
+
+def test_image_token_cache_encodes_each_frame_once_per_tokenizer_version():
+    spec = ObsSpec((ModalitySpec("image", (4, 4, 3)),))
+    buf = ReplayBuffer(spec, ActionSpec("discrete", 2), capacity=2, seed=0)
+    for t in range(10):
+        buf.add({"image": np.full((4, 4, 3), t, np.uint8)}, 0, 0.0, t == 9, False)
+    calls = []
+
+    def encode(frames, offset=0):
+        calls.append(len(frames))
+        return frames[:, 0, 0, :2].long() + offset  # a "tokenizer": 2 tokens per frame
+
+    idx = np.array([[1, 2, 2], [3, 1, 9]])
+    tok = buf.cached_image_tokens(idx, 0, encode)
+    assert tok.shape == (2, 3, 2) and tok[..., 0].tolist() == [[1, 2, 2], [3, 1, 9]]
+    assert calls == [4]  # unique frames 1, 2, 3, 9
+    buf.cached_image_tokens(np.array([2, 3, 4]), 0, encode)
+    assert calls == [4, 1]  # only frame 4 is new
+    # a tokenizer update makes every cached token stale
+    tok = buf.cached_image_tokens(np.array([2, 3]), 1, lambda f: encode(f, offset=100))
+    assert calls == [4, 1, 2] and tok[:, 0].tolist() == [102, 103]
+    # growing the buffer keeps the cache
+    for t in range(10):
+        buf.add({"image": np.zeros((4, 4, 3), np.uint8)}, 0, 0.0, False, False)
+    buf.cached_image_tokens(np.array([2, 3]), 1, encode)
+    assert calls == [4, 1, 2]
+
+
+def test_cached_tokens_equal_direct_encoding_in_training(tmp_path):
+    """The agent's WM/controller batches read the cache; its tokens are the tokenizer's."""
+    from pathlib import Path
+
+    from simulus.cli import SimulusCLI
+
+    tiny = str(Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml")
+    cli = SimulusCLI(args=["fit", "--config", tiny, "--data.env.id", "Breakout", "--trainer.default_root_dir", str(tmp_path)])
+    agent, buf = cli.model, cli.datamodule.buffer
+    assert int(agent.tokenizer.version) == 4  # 2 tokenizer steps per epoch
+    fresh = buf._token_version[: len(buf)] == int(agent.tokenizer.version)
+    assert fresh.any()  # the last epoch's WM / controller batches filled the cache
+    idx = np.nonzero(fresh)[0][:16]
+    direct = agent.tokenizer.net.encode({"image": torch.from_numpy(buf.data["obs/image"][idx])})["image"]
+    torch.testing.assert_close(torch.from_numpy(buf._tokens[idx].astype(np.int64)), direct)

@@ -198,6 +198,10 @@ class SimulusAgent(pl.LightningModule):
             self.collect(batch["steps"])
             return
         module = getattr(self, phase)
+        if phase != "tokenizer" and "image" in self.datamodule.obs_spec and "frame_indices" in batch:
+            batch["obs_tokens"] = {"image": self.datamodule.buffer.cached_image_tokens(
+                batch["frame_indices"].cpu().numpy(), int(self.tokenizer.version),
+                lambda frames: self.tokenizer.net.encode_images(frames.to(self.device))).to(self.device)}
         if phase == "controller":
             out, _ = module.compute_loss(batch, critic_only=self.epoch_plan().critic_only)
         else:
@@ -208,6 +212,8 @@ class SimulusAgent(pl.LightningModule):
         self.manual_backward(out.loss)
         self.clip_gradients(opt, gradient_clip_val=module.optim.grad_clip, gradient_clip_algorithm="norm")
         opt.step()
+        if phase == "tokenizer":
+            self.tokenizer.version += 1  # every cached image token is stale now
         if phase == "world_model":
             self.datamodule.buffer.update_priorities(batch["indices"], out.per_sample_loss)
             out.logs["priority_mean"] = torch.as_tensor(self.datamodule.buffer.data["priority"][: len(self.datamodule.buffer)].mean())

@@ -61,11 +61,19 @@ class ReplayBuffer:
 
     def _alloc(self, capacity: int) -> None:
         new = self._fields(capacity)
+        versions = np.full(capacity, -1, np.int64)
+        tokens = None
         if hasattr(self, "data"):
             for k, v in self.data.items():
                 new[k][: self.size] = v[: self.size]
+            versions[: self.size] = self._token_version[: self.size]
+            if self._tokens is not None:
+                tokens = np.zeros((capacity, self._tokens.shape[1]), np.int16)
+                tokens[: self.size] = self._tokens[: self.size]
         self.data = new
         self.capacity = capacity
+        # Image-token cache (not checkpointed: it is rebuilt as frames are sampled).
+        self._token_version, self._tokens = versions, tokens
 
     def add(self, obs: dict[str, np.ndarray], action, reward: float, terminated: bool, truncated: bool) -> int:
         """Store one step: the observation, the action taken in it, and what followed."""
@@ -111,6 +119,7 @@ class ReplayBuffer:
         out["rewards"] = torch.from_numpy(d["reward"][idx] * mask)
         out["terminated"] = torch.from_numpy(d["terminated"][idx] & mask.astype(bool))
         out["mask"] = torch.from_numpy(mask.astype(np.float32))
+        out["frame_indices"] = torch.from_numpy(idx)
         return out
 
     # ---------------------------------------------------------------- samplers
@@ -162,6 +171,23 @@ class ReplayBuffer:
         start = self.data["episode_start"][ends][:, None]
         mask = idx >= start
         return self._gather(np.maximum(idx, start), mask)
+
+    def cached_image_tokens(self, idx: np.ndarray, version: int, encode) -> torch.Tensor:
+        """Image tokens of the stored frames ``idx`` (any shape) under tokenizer
+        ``version``: frames encoded under another version (or never) are encoded now
+        with ``encode(frames uint8 (N, H, W, 3)) -> tokens (N, n)`` and cached, so a
+        frame is encoded at most once per tokenizer version. Returns int64 (*idx.shape, n)."""
+        flat = np.asarray(idx).reshape(-1)
+        unique = np.unique(flat)
+        stale = unique[self._token_version[unique] != version]
+        if stale.size:
+            tokens = encode(torch.from_numpy(self.data["obs/image"][stale]))
+            if self._tokens is None or self._tokens.shape[1] != tokens.shape[1]:
+                self._tokens = np.zeros((self.capacity, tokens.shape[1]), np.int16)
+                self._token_version[:] = -1
+            self._tokens[stale] = tokens.cpu().numpy()
+            self._token_version[stale] = version
+        return torch.from_numpy(self._tokens[flat].astype(np.int64)).view(*np.shape(idx), -1)
 
     def update_priorities(self, indices: torch.Tensor | np.ndarray, losses: torch.Tensor | np.ndarray) -> None:
         idx = np.asarray(indices.cpu() if torch.is_tensor(indices) else indices, np.int64)

@@ -38,7 +38,7 @@ class ControllerModule(pl.LightningModule):
 
     def rollout(self, batch: dict) -> Rollout:
         tokenizer, world_model, action_tokenizer = self._refs
-        obs_tokens = tokenizer.encode(batch["obs"])
+        obs_tokens = tokenizer.encode(batch["obs"], batch.get("obs_tokens"))
         actions = batch["actions"]
         was_training = world_model.training
         world_model.eval()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import lightning.pytorch as pl
+import torch
 
 from ..nn.tokenizers.base import TokenizerOutput
 from ..nn.tokenizers.multimodal import MultiModalTokenizer
@@ -14,6 +15,8 @@ class TokenizerModule(pl.LightningModule):
         super().__init__()
         self.net = net
         self.optim = optim
+        # Tokenizer updates so far: the version of the replay buffer's cached image tokens.
+        self.register_buffer("version", torch.zeros((), dtype=torch.long))
 
     def compute_loss(self, batch: dict) -> TokenizerOutput:
         return self.net.loss(batch["obs"])

@@ -23,7 +23,7 @@ class WorldModelModule(pl.LightningModule):
 
     def tokens(self, batch: dict) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         tokenizer, action_tokenizer = self._tok
-        return tokenizer.encode(batch["obs"]), action_tokenizer.encode(batch["actions"])
+        return tokenizer.encode(batch["obs"], batch.get("obs_tokens")), action_tokenizer.encode(batch["actions"])
 
     def compute_loss(self, batch: dict) -> WorldModelOutput:
         obs_tokens, act_tokens = self.tokens(batch)

@@ -84,11 +84,19 @@ class MultiModalTokenizer(nn.Module):
         return None if self.image is None else self.image.embedding_table.detach()
 
     @torch.no_grad()
-    def encode(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        missing = [k for k in self.kinds if k not in obs]
+    def encode(self, obs: dict[str, torch.Tensor], cached: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """Tokens of every modality; ``cached`` holds already-computed tokens of some
+        modalities (the replay buffer's image-token cache), used as they are."""
+        cached = cached or {}
+        missing = [k for k in self.kinds if k not in obs and k not in cached]
         if missing:
             raise KeyError(f"observation lacks modalities {missing}; has {sorted(obs)}")
-        return {k: self._encode(k, obs[k]) for k in self.kinds}
+        return {k: cached[k] if k in cached else self._encode(k, obs[k]) for k in self.kinds}
+
+    @torch.no_grad()
+    def encode_images(self, frames: torch.Tensor) -> torch.Tensor:
+        """Image tokens of frames (N, H, W, 3), in chunks of ``encode_chunk``."""
+        return self._encode("image", frames)
 
     def _encode(self, kind: str, x: torch.Tensor) -> torch.Tensor:
         tok = self.tokenizers[kind]
