@@ -78,7 +78,3 @@ class EpochPlan:
     collect_steps: int
     phases: tuple[tuple[str, int, int], ...]  # (phase, steps, batch size)
     critic_only: bool = False
-
-    @property
-    def num_batches(self) -> int:
-        return sum(steps for _, steps, _ in self.phases)

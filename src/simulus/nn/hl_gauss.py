@@ -86,7 +86,3 @@ def make_regression(cfg: HLGaussConfig) -> HLGauss | SymlogMSE:
         return HLGauss(cfg.num_bins, cfg.low, cfg.high, cfg.sigma_ratio)
     return SymlogMSE()
 
-
-def hl_gauss_sigma(num_bins: int = 128, low: float = -15.0, high: float = 15.0, ratio: float = 0.75) -> float:
-    return ratio * (high - low) / num_bins
-

@@ -12,7 +12,6 @@ observation loss skips ``j < context``) and, from its LAST output, the reward
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
@@ -237,9 +236,6 @@ class WorldModel(nn.Module):
         return WorldModelOutput(obs_loss + rew_loss + ter_loss + ens_loss, per_sample.detach(), logs)
 
     # --------------------------------------------------------------- imagination
-    def initial_states(self) -> None:
-        return None
-
     @torch.no_grad()
     def observe(self, states, start: int, obs_tokens, action_tokens, codebook=None):
         """Feed real blocks (B, C, ...) without predicting; returns (states, next start)."""
@@ -263,7 +259,3 @@ class WorldModel(nn.Module):
         jsd = ensemble_jsd([head(pop) for head in self.ensemble])
         return out.states, start + x.shape[1], next_tokens, reward, done_prob, jsd
 
-
-def max_jsd_bound(vocab_sizes: dict[str, tuple[int, ...]], ensemble_size: int) -> float:
-    """Upper bound of :func:`ensemble_jsd`: per distribution min(log V, log E)."""
-    return sum(sum(min(math.log(v), math.log(ensemble_size)) for v in vocab) for vocab in vocab_sizes.values())
