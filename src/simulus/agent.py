@@ -3,11 +3,11 @@ controller modules and runs the phase schedule (ARCHITECTURE.md).
 
 One Lightning epoch is one Simulus epoch:
 
-1. ``on_train_epoch_start`` asks the schedule for the epoch's plan and collects
-   the epoch's real steps with the current policy;
-2. the ReplayDataModule then yields the plan's phase-tagged batches in order
-   (tokenizer, world model, controller) and :meth:`training_step` sends each to
-   its module, with manual optimisation: one optimiser per module.
+the ReplayDataModule asks :meth:`SimulusAgent.epoch_plan` (the schedule) what
+the epoch does and yields it as phase tags, in order: ``collect`` (the epoch's
+real steps with the current policy), then tokenizer, world-model and controller
+batches. :meth:`training_step` runs each on its module, with manual
+optimisation: one optimiser per module.
 """
 
 from __future__ import annotations

@@ -46,6 +46,16 @@ def default_run_dir(env_id: str, seed) -> str:
 _UNUSED_OK = {"ddp": "ddp_find_unused_parameters_true", "ddp_spawn": "ddp_spawn_find_unused_parameters_true"}
 
 
+def _maybe_several(devices) -> bool:
+    """Whether Lightning's ``devices`` value may mean more than one device
+    (``"auto"`` / ``-1`` may, on a machine with several GPUs)."""
+    if devices in ("auto", -1, "-1"):
+        return True
+    if isinstance(devices, str):
+        return "," in devices or int(devices) > 1
+    return len(devices) > 1 if isinstance(devices, (list, tuple)) else int(devices) > 1
+
+
 def ddp_strategy(strategy, devices, num_nodes):
     """Each phase trains one of three modules, so under DDP the other two modules'
     parameters are unused in that step: plain ``ddp`` would fail at the first step.
@@ -53,10 +63,7 @@ def ddp_strategy(strategy, devices, num_nodes):
     find-unused-parameters variants."""
     if isinstance(strategy, str) and strategy in _UNUSED_OK:
         return _UNUSED_OK[strategy]
-    several = (num_nodes or 1) > 1 or devices in ("auto", -1, "-1") or (
-        isinstance(devices, int) and devices > 1) or (isinstance(devices, str) and devices.isdigit() and int(devices) > 1) or (
-        isinstance(devices, (list, tuple)) and len(devices) > 1) or (isinstance(devices, str) and "," in devices)
-    if strategy in (None, "auto") and several:
+    if strategy in (None, "auto") and ((num_nodes or 1) > 1 or _maybe_several(devices)):
         return "ddp_find_unused_parameters_true"
     return strategy
 

@@ -36,7 +36,7 @@ class Collector:
         self._resets = 0
 
     def _reset(self, policy: Policy) -> None:
-        self._obs, _ = self.env.reset(seed=self.seed + self._resets if self._resets == 0 else None)
+        self._obs, _ = self.env.reset(seed=self.seed if self._resets == 0 else None)
         self._resets += 1
         self._return, self._length = 0.0, 0
         policy.reset()
@@ -108,7 +108,6 @@ class ReplayDataModule(pl.LightningDataModule):
         self.seed = seed
         self.env = None
         self.buffer: ReplayBuffer | None = None
-        self.plan: EpochPlan | None = None
         self.segment_lengths: dict[str, int] = {}
         self.env_steps = 0  # global: all ranks together (the budget the schedule counts)
         self.local_env_steps = 0  # this rank's share
@@ -161,9 +160,8 @@ class ReplayDataModule(pl.LightningDataModule):
     def start_epoch(self) -> EpochPlan:
         """Ask the model (SimulusAgent) for this epoch's plan and segment lengths."""
         model = self.trainer.lightning_module
-        self.plan = model.epoch_plan()
         self.segment_lengths = dict(model.segment_lengths())
-        return self.plan
+        return model.epoch_plan()
 
     def on_before_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         if batch.get("phase") in ("tokenizer", "world_model", "controller") and "batch_size" in batch:

@@ -55,8 +55,7 @@ def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_en
                     policy.reset(row)
                     still.append(row)
             if len(still) < len(active):
-                keep = np.array(still)
-                policy.state = type(policy.state)([(h[keep], c[keep]) for h, c in policy.state.cores])
+                policy.state = policy.state.select(np.array(still))
                 active = [active[r] for r in still]
     finally:
         agent.train(was_training)

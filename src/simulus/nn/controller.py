@@ -137,6 +137,10 @@ class ReturnScale(nn.Module):
 class ControllerState:
     cores: list[tuple[torch.Tensor, torch.Tensor]]  # (h, c) per recurrent core
 
+    def select(self, rows) -> "ControllerState":
+        """The state of the given batch rows only."""
+        return ControllerState([(h[rows], c[rows]) for h, c in self.cores])
+
     def masked(self, keep: torch.Tensor) -> "ControllerState":
         k = keep.float().unsqueeze(-1)
         return ControllerState([(h * k, c * k) for h, c in self.cores])
