@@ -94,6 +94,22 @@ def test_games_list_is_the_atari_100k_suite():
     assert resolve_atari_game("breakout") == "Breakout"
 
 
+@pytest.mark.parametrize("name, canonical", [
+    ("breakout", "Breakout"), ("ALE/Breakout-v5", "Breakout"), ("BreakoutNoFrameskip-v4", "Breakout"),
+    ("SpaceInvaders", "SpaceInvaders"), ("space_invaders", "SpaceInvaders"), ("ALE/MontezumaRevenge-v5",
+    "MontezumaRevenge"), ("ms_pacman", "MsPacman"), ("up_n_down", "UpNDown")])
+def test_any_ale_game_resolves_as_users_write_it(name, canonical):
+    assert resolve_atari_game(name) == canonical
+
+
+def test_every_ale_game_is_known_and_the_26_are_among_them():
+    from simulus.envs.atari import ale_games, is_atari_100k_game
+
+    games = ale_games()
+    assert len(games) >= 100 and set(ATARI_GAMES) <= set(games)
+    assert is_atari_100k_game("ALE/Pong-v5") and not is_atari_100k_game("SpaceInvaders")
+
+
 def test_unknown_game_raises_clear_error():
     with pytest.raises(ValueError) as excinfo:
         make_atari_env("SpaceInvaderz", train=True)
@@ -268,18 +284,118 @@ def test_max_pool_and_early_game_over_with_stand_in_env():
 # --------------------------------------------------------------------------- life loss
 
 
-def test_training_episode_ends_on_life_loss_and_next_reset_starts_new_game():
+def test_training_episode_ends_on_life_loss_but_the_game_goes_on():
+    """SPEC 8: a lost life is a terminal for learning; the next reset is a soft one."""
     with atari(train=True, seed=0) as env:
         env.reset()
         _, (_, _, terminated, truncated, info) = run_until_life_loss(env)
         assert terminated and not truncated
         assert info["lives"] == 4 and not info["game_over"]
+        assert "game_return" not in info  # the game is not over
         assert not env.unwrapped.ale.game_over()
         with pytest.raises(RuntimeError):
             env.step(0)
+        frame_before = info["episode_frame_number"]
         _, info = env.reset()
-        assert info["lives"] == 5  # a fresh full game ...
-        assert info["episode_frame_number"] == info["noops"] <= 30  # ... with no-ops
+        assert info["soft_reset"] and info["noops"] == 0
+        assert info["lives"] == 4  # the same game, one life down ...
+        assert info["episode_frame_number"] == frame_before + 4  # ... one NOOP agent step later
+
+
+def test_soft_reset_observation_is_the_next_frame_of_the_same_game():
+    with atari(train=True, seed=0) as env:
+        env.reset()
+        run_until_life_loss(env)
+        calls = record_base_steps(env)
+        base_resets = []
+        original_reset = env.env.reset
+        env.env.reset = lambda **kw: base_resets.append(kw) or original_reset(**kw)
+        obs, info = env.reset()
+        assert base_resets == []  # the emulator was not reset
+        assert [action for action, _ in calls] == [0, 0, 0, 0]  # one NOOP agent step
+        pooled = np.maximum(calls[-2][1], calls[-1][1])
+        np.testing.assert_array_equal(obs["image"], expected_image(pooled))
+
+
+def test_seeded_or_full_reset_after_life_loss_starts_a_new_game():
+    for kwargs in ({"seed": 3}, {"options": {"full_reset": True}}):
+        with atari(train=True, seed=0) as env:
+            env.reset()
+            run_until_life_loss(env)
+            _, info = env.reset(**kwargs)
+            assert not info["soft_reset"] and info["lives"] == 5
+            assert info["episode_frame_number"] == info["noops"] >= 1
+
+
+def test_lives_fall_within_one_game_and_refill_only_after_game_over():
+    """Consecutive training episodes under a random policy, checked on raw ALE."""
+    rng = np.random.default_rng(1)
+    with atari(train=True, seed=1) as env:
+        _, info = env.reset()
+        ale = env.unwrapped.ale
+        assert info["lives"] == ale.lives() == 5
+        games, lives_seen, episode_ends = 0, [], []
+        for _ in range(3000):
+            _, _, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
+            lives_seen.append(ale.lives())
+            if terminated or truncated:
+                ended = dict(info)
+                _, info = env.reset()
+                episode_ends.append((ended, info))
+                if ended["game_over"] or truncated:
+                    games += 1
+                    assert "game_return" in ended and not info["soft_reset"]
+                    assert info["lives"] == 5 == ale.lives()
+                else:  # a life lost: the next episode continues the same game
+                    assert ended["life_loss"] and "game_return" not in ended
+                    assert info["soft_reset"] and info["lives"] == ended["lives"] == ale.lives() < 5
+                    assert info["game_step"] == ended["game_step"] + 1
+        assert games >= 2 and len(episode_ends) >= 5 * games
+        # most training frames now show fewer than full lives (it was 0% with full resets)
+        assert np.mean(np.asarray(lives_seen) < 5) > 0.5
+
+
+def test_game_return_sums_the_raw_rewards_of_all_lives():
+    with atari(train=True, seed=2) as env:
+        env.reset()
+        add_reward_to_base(env, 1.0)  # every raw frame: +1, clipped to +1 per agent step
+        rng = np.random.default_rng(2)
+        total = steps = 0.0
+        for _ in range(5000):
+            _, reward, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
+            total += info["raw_reward"]
+            steps += 1
+            assert reward == 1.0
+            if "game_return" in info:
+                break
+            if terminated or truncated:
+                _, reset_info = env.reset()
+                total += reset_info["raw_reward"]  # the soft reset's NOOP step
+                steps += 1
+        assert info["game_over"]
+        assert info["game_return"] == total and info["game_length"] == steps == info["game_step"]
+
+
+def test_training_time_limit_counts_the_frames_of_the_whole_game():
+    with atari(train=True, seed=0, max_frames_train=60 * 4) as env:
+        env.reset()
+        rng = np.random.default_rng(0)
+        lives_lost, agent_steps = 0, 0
+        while True:
+            _, _, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
+            agent_steps += 1
+            if terminated:
+                assert info["life_loss"] and not info["game_over"]
+                lives_lost += 1
+                _, reset_info = env.reset()
+                agent_steps += 1  # the soft reset's NOOP step is part of the game
+                assert reset_info["soft_reset"]
+            elif truncated:
+                break
+        assert lives_lost >= 1  # the limit spanned several lives ...
+        assert agent_steps == info["game_step"] == info["game_length"] == 60  # ... and counted all of them
+        _, info = env.reset()
+        assert not info["soft_reset"] and info["lives"] == 5
 
 
 def test_test_episode_continues_after_life_loss():
@@ -290,6 +406,22 @@ def test_test_episode_continues_after_life_loss():
         assert not terminated and not truncated
         *_, info = env.step(1)  # the episode goes on
         assert info["lives"] == 4
+
+
+def test_test_episode_is_a_whole_game():
+    rng = np.random.default_rng(0)
+    with atari(train=False, seed=0) as env:
+        env.reset()
+        life_losses, total = 0, 0.0
+        for _ in range(5000):
+            _, reward, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
+            total += reward
+            life_losses += info["life_loss"]
+            if terminated or truncated:
+                break
+        assert terminated and info["game_over"] and info["lives"] == 0
+        assert life_losses == 5  # never stopped at any of them
+        assert info["game_return"] == total
 
 
 # --------------------------------------------------------------------------- rewards
@@ -373,3 +505,61 @@ def test_passes_gymnasium_env_checker_and_spec_rebuilds_env():
             assert rebuilt.protocol == env.protocol
         finally:
             rebuilt.close()
+
+
+# --------------------------------------------------------------------------- any ALE game
+
+OTHER_GAMES = ("SpaceInvaders", "MontezumaRevenge", "Pitfall", "Enduro", "Tetris", "Skiing")
+
+
+@pytest.mark.parametrize("game", OTHER_GAMES)
+def test_other_ale_games_run_under_the_same_protocol(game):
+    for train in (True, False):
+        with atari(game, train=train, seed=0) as env:
+            assert env.unwrapped.ale.getFloat("repeat_action_probability") == 0.0
+            assert env.action_space.n == len(env.unwrapped.ale.getMinimalActionSet())
+            obs, info = env.reset()
+            assert obs["image"].shape == (64, 64, 3) and (info["noops"] == 1) != train
+            for _ in range(20):
+                *_, terminated, truncated, _ = env.step(env.action_space.sample())
+                if terminated or truncated:
+                    env.reset()
+
+
+def test_games_without_noop_need_the_full_action_set():
+    with pytest.raises(ValueError, match="full_action_space"):
+        make_atari_env("Backgammon", train=True)
+    with atari("Backgammon", train=True, seed=0, full_action_space=True) as env:
+        assert env.action_space.n == 18
+        env.reset()
+        env.step(0)
+
+
+@pytest.mark.slow
+def test_every_ale_game_constructs_and_steps():
+    from simulus.envs.atari import ale_games
+
+    for game in ale_games():
+        kwargs = {"full_action_space": True} if game in ("Backgammon", "VideoCheckers") else {}
+        with atari(game, train=True, seed=0, **kwargs) as env:
+            env.reset()
+            for _ in range(5):
+                *_, terminated, truncated, _ = env.step(env.action_space.sample())
+                if terminated or truncated:
+                    env.reset()
+
+
+def test_registry_routes_every_spelling_to_the_protocol_and_reports_by_benchmark():
+    from simulus.envs.registry import EnvConfig, benchmark_of, canonical_env_id, env_kind, make_env
+
+    for env_id in ("Breakout", "breakout", "ALE/Breakout-v5", "SpaceInvaders", "ALE/SpaceInvaders-v5"):
+        assert env_kind(env_id) == "atari"
+        env = make_env(EnvConfig(env_id), train=True, seed=0)
+        try:
+            assert isinstance(env, AtariProtocolWrapper) and env.protocol.terminate_on_life_loss
+        finally:
+            env.close()
+    assert benchmark_of("breakout") == benchmark_of("ALE/Pong-v5") == "atari"  # human-normalised
+    assert benchmark_of("SpaceInvaders") == "gym"  # no human reference: raw scores
+    assert canonical_env_id("ALE/SpaceInvaders-v5") == "SpaceInvaders"
+    assert env_kind("CartPole-v1") == "gym"

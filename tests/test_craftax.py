@@ -162,3 +162,18 @@ def test_seeding_is_deterministic(env):
             np.testing.assert_array_equal(a[key], b[key])
     other, _ = env.reset(seed=124)
     assert not np.array_equal(first["grid"], other["grid"])
+
+
+def test_spec_recreates_the_env(env):
+    import gymnasium as gym
+
+    rebuilt = gym.make(env.spec)
+    try:
+        assert rebuilt.observation_space == env.observation_space
+        assert rebuilt.action_space == env.action_space
+        first, _ = env.reset(seed=7)
+        again, _ = rebuilt.reset(seed=7)
+        for key in first:
+            np.testing.assert_array_equal(first[key], again[key])
+    finally:
+        rebuilt.close()

@@ -3,15 +3,29 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
 
 pytest.importorskip("dm_control", reason="DMC tests need dm_control (pip install 'simulus[dmc]')")
 
+import gymnasium as gym  # noqa: E402
 from gymnasium import spaces  # noqa: E402
+from gymnasium.envs.registration import EnvSpec  # noqa: E402
+from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-from simulus.envs.dmc import DMC_TASKS, make_dmc_env  # noqa: E402
+from simulus.envs.dmc import (  # noqa: E402
+    DMC_ENV_IDS,
+    DMC_TASKS,
+    DMCEnv,
+    dmc_env_id,
+    make_dmc_env,
+    register_dmc_envs,
+    resolve_dmc_task,
+)
 
 # Observation and action sizes of the flattened proprioceptive tasks.
 KNOWN_DIMS = {
@@ -63,11 +77,6 @@ def test_every_task_constructs_and_matches_its_spaces(task):
     env.close()
 
 
-@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")
-def test_gymnasium_env_checker_passes():
-    from gymnasium.utils.env_checker import check_env
-
-    check_env(make_dmc_env("cartpole-swingup", seed=0), skip_render_check=True)
 
 
 def test_unknown_task_raises_naming_it_and_listing_valid_ones():
@@ -138,3 +147,231 @@ def test_seeding_is_deterministic():
     assert a[1] == b[1] == c[1]
     d = first_obs_and_rewards(make_dmc_env("reacher-hard", seed=8))
     assert not np.array_equal(a[0], d[0])
+
+
+# --- gymnasium registration, names, env checker, spec round trip, rendering ---------------------
+
+
+def _run_python(code: str, mujoco_gl: str | None) -> subprocess.CompletedProcess:
+    """Run ``code`` in a fresh interpreter with ``MUJOCO_GL`` set to ``mujoco_gl`` (``None``: unset)."""
+    env = dict(os.environ)
+    env.pop("MUJOCO_GL", None)
+    if mujoco_gl is not None:
+        env["MUJOCO_GL"] = mujoco_gl
+    return subprocess.run(
+        [sys.executable, "-W", "error::UserWarning", "-c", textwrap.dedent(code)],
+        env=env, capture_output=True, text=True, timeout=120,
+    )
+
+
+def _assert_ok(result: subprocess.CompletedProcess) -> None:
+    assert result.returncode == 0 and result.stdout.strip().endswith("OK"), (
+        f"subprocess failed (rc={result.returncode})\nstdout:\n{result.stdout}\nstderr:\n{result.stderr}"
+    )
+
+
+def test_env_ids_follow_the_dmc_namespace():
+    assert DMC_ENV_IDS == tuple(f"DMC/{task}-v0" for task in DMC_TASKS)
+    assert [dmc_env_id(task) for task in DMC_TASKS] == list(DMC_ENV_IDS)
+    assert dmc_env_id("Walker_Run") == "DMC/walker-run-v0"
+    with pytest.raises(ValueError, match="walker-fly"):
+        dmc_env_id("walker-fly")
+
+
+def test_registration_registers_every_task_without_importing_dm_control():
+    result = _run_python(
+        """
+        import sys
+        import gymnasium as gym
+        from simulus.envs.dmc import DMC_ENV_IDS, DMC_TASKS, register_dmc_envs
+
+        for env_id in DMC_ENV_IDS:  # importing the module registers; start from a clean slate
+            gym.registry.pop(env_id, None)
+        register_dmc_envs()
+        register_dmc_envs()  # idempotent: re-registering would warn ("Overriding ..."), an error here
+        assert len(DMC_TASKS) == 18
+        for task, env_id in zip(DMC_TASKS, DMC_ENV_IDS):
+            spec = gym.spec(env_id)
+            assert spec.entry_point == "simulus.envs.dmc:DMCEnv", spec.entry_point
+            assert spec.kwargs == {"task": task, "action_repeat": 2, "time_limit": 1000}, spec.kwargs
+            assert spec.max_episode_steps is None, spec.max_episode_steps
+            assert spec.order_enforce is False and spec.disable_env_checker is True
+        loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("dm_control", "mujoco"))
+        assert not loaded, loaded
+        print("OK")
+        """,
+        mujoco_gl=None,
+    )
+    _assert_ok(result)
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["walker-run", "DMC/walker-run-v0", "dmc/walker-run", "walker_run", "Walker-Run", "WALKER_RUN",
+     " walker-run-v0"],
+)
+def test_resolve_accepts_the_usual_spellings(name):
+    assert resolve_dmc_task(name) == "walker-run"
+
+
+@pytest.mark.parametrize("task", DMC_TASKS)
+def test_resolve_round_trips_every_task(task):
+    for spelling in (task, task.upper(), task.replace("-", "_"), dmc_env_id(task), f"dmc/{task}"):
+        assert resolve_dmc_task(spelling) == task, spelling
+    assert resolve_dmc_task(task.replace("_", "-").title()) == task  # "Ball-In-Cup-Catch"
+
+
+@pytest.mark.parametrize(
+    "name", ["walker-fly", "walker", "run", "", "dm_control/walker-run-v0", "DMC/walker-run-v1", None, 3]
+)
+def test_resolve_rejects_unknown_names(name):
+    assert resolve_dmc_task(name) is None
+
+
+@pytest.mark.parametrize("name", ["DMC/ball_in_cup-catch-v0", "Ball_In_Cup_Catch", "finger-turn-easy"])
+def test_make_dmc_env_accepts_resolvable_names(name):
+    env = make_dmc_env(name, seed=0)
+    assert env.unwrapped.task == resolve_dmc_task(name)
+    assert env.spec.id == dmc_env_id(name)
+
+
+def test_gym_make_by_id_reproduces_the_protocol():
+    env = gym.make("DMC/walker-run-v0", seed=3)
+    assert type(env) is DMCEnv and env.unwrapped is env  # no gymnasium wrappers (no TimeLimit)
+    protocol = (env.task, env.action_repeat, env.time_limit, env.max_episode_steps)
+    assert protocol == ("walker-run", 2, 1000, 500)
+    assert env.spec.max_episode_steps is None
+    reference = make_dmc_env("walker-run", seed=3)
+    assert type(reference) is DMCEnv and reference.spec.id == "DMC/walker-run-v0"
+    np.testing.assert_array_equal(env.reset()[0]["vector"], reference.reset()[0]["vector"])
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")
+@pytest.mark.parametrize("task", ["cartpole-balance", "walker-run", "cartpole-swingup"])
+def test_gymnasium_env_checker_passes(task):
+    env = make_dmc_env(task, seed=0)
+    check_env(env.unwrapped, skip_render_check=True)
+    check_env(env, skip_render_check=True)
+    check_env(gym.make(dmc_env_id(task)), skip_render_check=True)
+
+
+def _rollout(env, **reset_kwargs):
+    obs, _ = env.reset(**reset_kwargs)
+    rng = np.random.default_rng(0)
+    steps = []
+    for _ in range(5):
+        action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        steps.append((reward, terminated, truncated, next_obs["vector"]))
+    return obs["vector"], steps
+
+
+@pytest.mark.parametrize("task", ["walker-run", "hopper-hop"])
+def test_spec_round_trip_rebuilds_the_same_env(task):
+    env = make_dmc_env(task, seed=5)
+    for spec in (env.spec, EnvSpec.from_json(env.spec.to_json())):
+        clone = gym.make(spec)
+        assert type(clone) is DMCEnv
+        assert clone.observation_space == env.observation_space
+        assert clone.action_space == env.action_space
+        assert clone.spec.kwargs == env.spec.kwargs
+    first, steps = _rollout(env)  # the constructor seed
+    clone_first, clone_steps = _rollout(gym.make(env.spec))
+    np.testing.assert_array_equal(first, clone_first)
+    assert [s[:3] for s in steps] == [s[:3] for s in clone_steps]
+    for (_, _, _, a), (_, _, _, b) in zip(steps, clone_steps):
+        np.testing.assert_array_equal(a, b)
+    # An explicit reset seed matches as well, and a different constructor seed does not.
+    np.testing.assert_array_equal(_rollout(env, seed=11)[0], _rollout(gym.make(env.spec), seed=11)[0])
+    assert not np.array_equal(first, _rollout(make_dmc_env(task, seed=6))[0])
+
+
+def test_spec_round_trip_keeps_non_default_arguments():
+    env = make_dmc_env("cartpole-balance", seed=0, action_repeat=3, time_limit=7, render_mode="rgb_array",
+                       render_height=32, render_width=48, camera_id=1)
+    clone = gym.make(env.spec)
+    assert (clone.action_repeat, clone.time_limit, clone.max_episode_steps) == (3, 7, 3)
+    rendering = (clone.render_mode, clone.render_height, clone.render_width, clone.camera_id)
+    assert rendering == ("rgb_array", 32, 48, 1)
+
+
+@pytest.mark.filterwarnings("ignore:.*not in the possible render_modes")
+def test_render_metadata_and_arguments():
+    assert DMCEnv.metadata["render_modes"] == ["rgb_array"]
+    cartpole = make_dmc_env("cartpole-balance", seed=0)  # control timestep 0.01 s
+    assert cartpole.metadata["render_fps"] == pytest.approx(50.0)
+    slower = make_dmc_env("cartpole-balance", seed=0, action_repeat=4)
+    assert slower.metadata["render_fps"] == pytest.approx(25.0)
+    assert make_dmc_env("walker-run", seed=0).metadata["render_fps"] == pytest.approx(20.0)  # 0.025 s
+    assert cartpole.render_mode is None and (cartpole.render_height, cartpole.render_width) == (64, 64)
+    assert cartpole.camera_id == 0
+    cartpole.reset()
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert cartpole.render() is None
+    with pytest.raises(ValueError, match="render_mode"):
+        make_dmc_env("cartpole-balance", render_mode="human_pixels")
+
+
+@pytest.mark.parametrize("mujoco_gl", ["disabled", None])
+def test_render_without_gl_backend_raises_a_clear_error(mujoco_gl):
+    # MUJOCO_GL=disabled is what scripts/test.sh exports, and what simulus sets when it is unset.
+    result = _run_python(
+        """
+        from simulus.envs.dmc import make_dmc_env
+
+        env = make_dmc_env("cartpole-balance", seed=0, render_mode="rgb_array")
+        env.reset()
+        try:
+            env.render()
+        except RuntimeError as exc:
+            message = str(exc)
+        else:
+            raise AssertionError("render() did not raise without a GL backend")
+        assert "MUJOCO_GL=egl" in message and "training does not need" in message, message
+        env.step(env.action_space.sample())  # the environment itself still works
+        print("OK")
+        """,
+        mujoco_gl=mujoco_gl,
+    )
+    _assert_ok(result)
+
+
+def test_rendering_with_egl_in_a_subprocess():
+    probe = _run_python(
+        """
+        from dm_control import suite
+
+        env = suite.load("cartpole", "balance")
+        env.reset()
+        assert env.physics.render(16, 16, camera_id=0).shape == (16, 16, 3)
+        print("OK")
+        """,
+        mujoco_gl="egl",
+    )
+    if probe.returncode != 0:
+        pytest.skip(f"EGL rendering is unavailable on this machine: {probe.stderr.strip().splitlines()[-1:]}")
+    result = _run_python(
+        """
+        import warnings
+
+        import numpy as np
+        from gymnasium.utils.env_checker import check_env
+        from simulus.envs.dmc import make_dmc_env
+
+        env = make_dmc_env("cartpole-balance", seed=0, render_mode="rgb_array")
+        env.reset()
+        frame = env.render()
+        assert isinstance(frame, np.ndarray), type(frame)
+        assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8, (frame.shape, frame.dtype)
+        assert frame.min() < frame.max(), "constant frame"
+        wide = make_dmc_env("walker-run", seed=0, render_mode="rgb_array", render_height=48, render_width=80)
+        wide.reset()
+        assert wide.render().shape == (48, 80, 3)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*Box observation space (minimum|maximum) value")
+            check_env(env.unwrapped)  # with the render checks
+        print("OK")
+        """,
+        mujoco_gl="egl",
+    )
+    _assert_ok(result)

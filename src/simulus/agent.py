@@ -119,6 +119,8 @@ class SimulusAgent(pl.LightningModule):
         # episode statistics of the collected steps, reduced over all ranks when logged
         self.episode_return = MeanMetric()
         self.episode_length = MeanMetric()
+        self.game_return = MeanMetric()
+        self.game_length = MeanMetric()
 
     # ------------------------------------------------------------------ build
     @property
@@ -179,13 +181,20 @@ class SimulusAgent(pl.LightningModule):
         if not hasattr(self, "_acting"):
             self._acting = self.policy(seed=dm.seed + dm.rank)
         finished = dm.collect(self._acting, steps)
-        for ret, length in finished:
+        for ret, length in finished.episodes:
             self.episode_return.update(ret)
             self.episode_length.update(length)
+        for ret, length in finished.games:
+            self.game_return.update(ret)
+            self.game_length.update(length)
         # under several processes every rank must log (the metric syncs over all of them)
-        if self.episode_return.update_count or self.trainer.world_size > 1:
+        several = self.trainer.world_size > 1
+        if self.episode_return.update_count or several:
             self.log("train/episode_return", self.episode_return, on_step=False, on_epoch=True)
             self.log("train/episode_length", self.episode_length, on_step=False, on_epoch=True)
+        if self.game_return.update_count or several:  # whole games (Atari: all lives, raw score)
+            self.log("train/game_return", self.game_return, on_step=False, on_epoch=True)
+            self.log("train/game_length", self.game_length, on_step=False, on_epoch=True)
         # env_steps is global (all ranks); the buffer size is this rank's shard
         self.log("env_steps", float(dm.env_steps), on_step=False, on_epoch=True, reduce_fx="max", batch_size=1)
         self.log("buffer_size", float(len(dm.buffer)), on_step=False, on_epoch=True, reduce_fx="sum", batch_size=1,

@@ -4,6 +4,7 @@ the per-epoch iterator of phase-tagged batches that Lightning trains on."""
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Protocol
 
@@ -23,6 +24,18 @@ class Policy(Protocol):
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray | int: ...
 
 
+@dataclass
+class Collected:
+    """What one call of :meth:`Collector.collect` finished, as ``(return, length)`` pairs.
+
+    ``episodes`` are the learning episodes (on Atari in training, one per life);
+    ``games`` are whole games with their raw returns. An env that reports no
+    ``game_return`` in its ``info`` plays one game per episode."""
+
+    episodes: list[tuple[float, int]] = field(default_factory=list)
+    games: list[tuple[float, int]] = field(default_factory=list)
+
+
 class Collector:
     """Steps one training environment with a policy and stores every step."""
 
@@ -35,29 +48,35 @@ class Collector:
         self._length = 0
         self._resets = 0
 
-    def _reset(self, policy: Policy) -> None:
-        self._obs, _ = self.env.reset(seed=self.seed if self._resets == 0 else None)
+    def _reset(self, policy: Policy, out: Collected) -> None:
+        self._obs, info = self.env.reset(seed=self.seed if self._resets == 0 else None)
+        if "game_return" in info:  # the game ended inside the reset (Atari's soft reset)
+            out.games.append((float(info["game_return"]), int(info["game_length"])))
         self._resets += 1
         self._return, self._length = 0.0, 0
         policy.reset()
 
-    def collect(self, policy: Policy, steps: int) -> list[tuple[float, int]]:
-        """Run ``steps`` environment steps; returns (return, length) of finished episodes."""
-        finished = []
+    def collect(self, policy: Policy, steps: int) -> Collected:
+        """Run ``steps`` environment steps; returns the episodes and games they finished."""
+        out = Collected()
         for _ in range(steps):
             if self._obs is None:
-                self._reset(policy)
+                self._reset(policy, out)
             action = policy.act(self._obs)
             next_obs, reward, terminated, truncated, info = self.env.step(action)
             self.buffer.add(self._obs, action, float(reward), bool(terminated), bool(truncated))
             self._return += float(info.get("raw_reward", reward))
             self._length += 1
+            if "game_return" in info:
+                out.games.append((float(info["game_return"]), int(info["game_length"])))
             if terminated or truncated:
-                finished.append((self._return, self._length))
+                out.episodes.append((self._return, self._length))
+                if "game_return" not in info and "game_step" not in info:
+                    out.games.append((self._return, self._length))
                 self._obs = None
             else:
                 self._obs = next_obs
-        return finished
+        return out
 
 
 class PhaseBatches(IterableDataset):
@@ -148,13 +167,13 @@ class ReplayDataModule(pl.LightningDataModule):
             self.env.close()
 
     # --------------------------------------------------------------- the loop
-    def collect(self, policy: Policy, steps: int) -> list[tuple[float, int]]:
+    def collect(self, policy: Policy, steps: int) -> Collected:
         """Collect this rank's share of ``steps`` (a global count)."""
         local = self.share(steps)
         finished = self.collector.collect(policy, local)
         self.env_steps += steps
         self.local_env_steps += local
-        self.episodes += len(finished)
+        self.episodes += len(finished.episodes)
         return finished
 
     def start_epoch(self) -> EpochPlan:

@@ -364,4 +364,10 @@ def make_craftax_env(
             the extra: ``pip install 'simulus[craftax]'``.
         ValueError: for an unsupported ``env_id``.
     """
-    return CraftaxEnv(env_id, seed=seed, cache_dir=cache_dir, light_from_state=light_from_state)
+    env = CraftaxEnv(env_id, seed=seed, cache_dir=cache_dir, light_from_state=light_from_state)
+    # a spec, so that ``gymnasium.make(env.spec)`` re-creates the env (it is not in gymnasium's registry)
+    env.spec = gym.envs.registration.EnvSpec(
+        id=f"simulus/{env_id}", entry_point=f"{__name__}:CraftaxEnv", disable_env_checker=True,
+        kwargs={"env_id": env_id, "seed": seed, "cache_dir": None if cache_dir is None else str(cache_dir),
+                "light_from_state": light_from_state})
+    return env

@@ -14,17 +14,28 @@ Protocol (SPEC section 8, "DMC proprioception 500K"):
   truncated after ``time_limit`` control steps (1000 by default, i.e. 500 agent
   steps with action repeat 2).
 
+Gymnasium ids: every task is registered as ``DMC/<domain>-<task>-v0`` (for
+example ``DMC/walker-run-v0``) with the protocol's keyword arguments, when this
+module is imported or :func:`register_dmc_envs` is called; registering does not
+import ``dm_control``. The ``DMC`` namespace is deliberately not shimmy's
+``dm_control`` one, whose environments follow other conventions. Gymnasium's
+``TimeLimit``, ``OrderEnforcing`` and passive-checker wrappers are not applied:
+``gym.make("DMC/walker-run-v0", seed=3)`` returns the :class:`DMCEnv` itself,
+with ``env.spec`` set so that ``gym.make(env.spec)`` rebuilds it.
+
 Rendering backend: ``MUJOCO_GL`` is set to ``"disabled"`` (unless the user has
 already set it) *before* ``dm_control`` is imported. With the installed
 ``mujoco``/``dm_control`` this loads and steps every proprioceptive task
-without any OpenGL library (no EGL/OSMesa needed on headless machines); only
-pixel rendering is unavailable, which this module never uses. Users who want
-pixels can export ``MUJOCO_GL=egl`` before importing this module.
+without any OpenGL library (no EGL/OSMesa needed on headless machines); training
+never renders. To render frames (``render_mode="rgb_array"``), export
+``MUJOCO_GL=egl`` (or ``osmesa``) before the process starts: dm_control reads
+the variable once, when it is first imported.
 """
 
 from __future__ import annotations
 
 import os
+import re
 from collections import OrderedDict
 from typing import Any
 
@@ -32,7 +43,16 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-__all__ = ["DMC_TASKS", "DMCEnv", "make_dmc_env"]
+__all__ = [
+    "DMC_ENV_IDS",
+    "DMC_NAMESPACE",
+    "DMC_TASKS",
+    "DMCEnv",
+    "dmc_env_id",
+    "make_dmc_env",
+    "register_dmc_envs",
+    "resolve_dmc_task",
+]
 
 #: The 18 DMC proprioception tasks of the DreamerV3 / Simulus benchmark.
 DMC_TASKS: tuple[str, ...] = (
@@ -56,6 +76,100 @@ DMC_TASKS: tuple[str, ...] = (
     "walker-walk",
 )
 
+#: Gymnasium namespace of the registered tasks (``DMC/walker-run-v0``).
+DMC_NAMESPACE = "DMC"
+
+#: The gymnasium ids of :data:`DMC_TASKS`, in the same order.
+DMC_ENV_IDS: tuple[str, ...] = tuple(f"{DMC_NAMESPACE}/{task}-v0" for task in DMC_TASKS)
+
+#: Import path of the registered entry point (the class itself, see ``gym.register``).
+_ENTRY_POINT = f"{__name__}:DMCEnv"
+
+_RENDER_HELP = (
+    "DMCEnv.render() needs an OpenGL backend: export MUJOCO_GL=egl (GPU or headless EGL) or "
+    "MUJOCO_GL=osmesa (CPU software rendering) before the process starts; dm_control reads "
+    "MUJOCO_GL once, when it is first imported, so setting it later has no effect. simulus "
+    "defaults to MUJOCO_GL=disabled because training does not need rendering."
+)
+
+
+def _squash(text: str) -> str:
+    """Lower-case ``text`` and drop everything that is not a letter or a digit."""
+    return re.sub(r"[^0-9a-z]", "", text.lower())
+
+
+_SQUASHED_TASKS: dict[str, str] = {_squash(task): task for task in DMC_TASKS}
+assert len(_SQUASHED_TASKS) == len(DMC_TASKS), "squashed DMC task names must be unique"
+
+
+def resolve_dmc_task(name: Any) -> str | None:
+    """The :data:`DMC_TASKS` entry that ``name`` spells, or ``None``.
+
+    Accepted spellings of one task (case-insensitive, separators free):
+    ``walker-run``, ``walker_run``, ``Walker-Run``, ``DMC/walker-run-v0``,
+    ``dmc/walker-run``. Names are compared once squashed to lower-case letters
+    and digits, after dropping an optional ``DMC`` namespace and ``v0`` version,
+    so ``ball_in_cup-catch`` and ``finger-turn_easy`` resolve too.
+    """
+    if not isinstance(name, str):
+        return None
+    squashed = _squash(name)
+    candidates = [squashed]
+    if squashed.endswith("v0"):  # no task name ends in "v0"
+        candidates.append(squashed[:-2])
+    prefix = _squash(DMC_NAMESPACE)  # no task name starts with "dmc"
+    candidates += [c[len(prefix):] for c in list(candidates) if c.startswith(prefix)]
+    for candidate in candidates:
+        if candidate in _SQUASHED_TASKS:
+            return _SQUASHED_TASKS[candidate]
+    return None
+
+
+def _canonical_task(task: Any) -> str:
+    """Resolve ``task`` with :func:`resolve_dmc_task` or raise a ValueError listing the tasks."""
+    resolved = resolve_dmc_task(task)
+    if resolved is None:
+        raise ValueError(
+            f"unknown DMC task {task!r}; valid tasks are: {', '.join(DMC_TASKS)} "
+            f"(also spelled like 'walker_run', 'Walker-Run' or '{DMC_NAMESPACE}/walker-run-v0')"
+        )
+    return resolved
+
+
+def dmc_env_id(task: str) -> str:
+    """The gymnasium id of a DMC task, e.g. ``"walker-run"`` -> ``"DMC/walker-run-v0"``.
+
+    ``task`` may be any spelling :func:`resolve_dmc_task` accepts.
+
+    Raises:
+        ValueError: if ``task`` names no DMC task.
+    """
+    return f"{DMC_NAMESPACE}/{_canonical_task(task)}-v0"
+
+
+def register_dmc_envs() -> None:
+    """Register every task of :data:`DMC_TASKS` with gymnasium as ``DMC/<task>-v0``.
+
+    Idempotent and cheap (ids already in the registry are left alone) and does
+    not import ``dm_control``. The registered keyword arguments reproduce the
+    benchmark protocol (``action_repeat=2``, ``time_limit=1000`` control steps);
+    ``gym.make`` keyword arguments (``seed``, ``render_mode``, ...) go to
+    :class:`DMCEnv`. No gymnasium ``TimeLimit`` is added (the environment
+    truncates itself), nor ``OrderEnforcing`` or the passive checker, so
+    ``gym.make`` returns the :class:`DMCEnv` itself.
+    """
+    for task, env_id in zip(DMC_TASKS, DMC_ENV_IDS):
+        if env_id in gym.registry:
+            continue
+        gym.register(
+            id=env_id,
+            entry_point=_ENTRY_POINT,
+            kwargs={"task": task, "action_repeat": 2, "time_limit": 1000},
+            max_episode_steps=None,
+            order_enforce=False,
+            disable_env_checker=True,
+        )
+
 
 def _import_suite():
     """Import ``dm_control.suite`` with a headless-safe default GL backend."""
@@ -70,10 +184,8 @@ def _import_suite():
 
 
 def _split_task(task: str) -> tuple[str, str]:
-    """Validate a ``domain-task`` name and split it into its two parts."""
-    if task not in DMC_TASKS:
-        raise ValueError(f"unknown DMC task {task!r}; valid tasks are: {', '.join(DMC_TASKS)}")
-    domain, name = task.split("-", 1)
+    """Validate a task name (any accepted spelling) and split it into domain and task."""
+    domain, name = _canonical_task(task).split("-", 1)
     return domain, name
 
 
@@ -87,16 +199,24 @@ def _flatten_observation(observation: "OrderedDict[str, Any]") -> np.ndarray:
 class DMCEnv(gym.Env):
     """A DMC task with action repeat, a flat vector observation and a time limit.
 
-    Use :func:`make_dmc_env` to build one. The underlying dm_control environment
-    is loaded with an infinite time limit; this wrapper counts control steps and
-    truncates the episode itself, so ``time_limit`` need not be a multiple of
-    ``action_repeat`` (the last agent step then repeats fewer times).
+    Use :func:`make_dmc_env` (or ``gym.make("DMC/walker-run-v0")``) to build
+    one. The underlying dm_control environment is loaded with an infinite time
+    limit; this wrapper counts control steps and truncates the episode itself,
+    so ``time_limit`` need not be a multiple of ``action_repeat`` (the last
+    agent step then repeats fewer times).
 
     ``info`` holds ``"control_steps"``, the number of control (physics-control)
     steps taken in the current episode.
+
+    Rendering: with ``render_mode="rgb_array"``, :meth:`render` returns the
+    ``(render_height, render_width, 3)`` uint8 frame of camera ``camera_id``.
+    It needs ``MUJOCO_GL=egl`` (or ``osmesa``) exported before the process
+    starts. ``metadata["render_fps"]`` is set per instance to
+    ``1 / (control timestep * action_repeat)``, one frame per agent step.
     """
 
-    metadata = {"render_modes": []}
+    # render_fps depends on the task and the action repeat: set in __init__.
+    metadata = {"render_modes": ["rgb_array"], "render_fps": None}
 
     def __init__(
         self,
@@ -105,21 +225,39 @@ class DMCEnv(gym.Env):
         seed: int | None = None,
         action_repeat: int = 2,
         time_limit: int = 1000,
+        render_mode: str | None = None,
+        render_height: int = 64,
+        render_width: int = 64,
+        camera_id: int | str = 0,
     ) -> None:
         domain, name = _split_task(task)
         if action_repeat < 1:
             raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
         if time_limit < 1:
             raise ValueError(f"time_limit must be >= 1, got {time_limit}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
+        if int(render_height) < 1 or int(render_width) < 1:
+            raise ValueError(f"render size must be positive, got {render_height}x{render_width}")
         suite = _import_suite()
-        self.task = task
+        self.task = f"{domain}-{name}"
         self.action_repeat = int(action_repeat)
         self.time_limit = int(time_limit)
+        self.render_mode = render_mode
+        self.render_height = int(render_height)
+        self.render_width = int(render_width)
+        self.camera_id = camera_id
         self._env = suite.load(
             domain,
             name,
             task_kwargs={"random": seed, "time_limit": float("inf")},
         )
+        self.metadata = {
+            **type(self).metadata,
+            "render_fps": 1.0 / (float(self._env.control_timestep()) * self.action_repeat),
+        }
 
         obs_dim = sum(int(np.prod(spec.shape)) for spec in self._env.observation_spec().values())
         self.observation_space = spaces.Dict(
@@ -186,6 +324,35 @@ class DMCEnv(gym.Env):
         obs = {"vector": _flatten_observation(time_step.observation)}
         return obs, reward, False, truncated, {"control_steps": self._control_steps}
 
+    def render(self) -> np.ndarray | None:
+        """The current frame as an ``(render_height, render_width, 3)`` uint8 array.
+
+        Returns ``None`` (with a warning) when the environment was built without
+        a ``render_mode``, as gymnasium environments do.
+
+        Raises:
+            RuntimeError: if no OpenGL backend is available, e.g. because the
+                process started with ``MUJOCO_GL=disabled`` (simulus's default);
+                the message says to export ``MUJOCO_GL=egl`` or ``osmesa``.
+        """
+        if self.render_mode is None:
+            gym.logger.warn(
+                "DMCEnv.render() was called without a render_mode; build the environment with "
+                "render_mode='rgb_array' to get frames."
+            )
+            return None
+        try:
+            frame = self._env.physics.render(
+                height=self.render_height, width=self.render_width, camera_id=self.camera_id
+            )
+        except ValueError:  # a bad camera_id or size: not a backend problem
+            raise
+        except Exception as exc:  # MUJOCO_GL=disabled: "No OpenGL rendering backend is available."
+            raise RuntimeError(
+                f"{_RENDER_HELP} (rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc})"
+            ) from exc
+        return np.asarray(frame, dtype=np.uint8)
+
     def close(self) -> None:
         """Release the dm_control environment."""
         self._env.close()
@@ -197,22 +364,47 @@ def make_dmc_env(
     seed: int | None = None,
     action_repeat: int = 2,
     time_limit: int = 1000,
+    render_mode: str | None = None,
+    **kwargs: Any,
 ) -> gym.Env:
     """Build a DMC proprioception task following the benchmark protocol.
 
+    The environment is built through gymnasium (``gym.make("DMC/<task>-v0")``,
+    without any gymnasium wrapper), so it is a :class:`DMCEnv` whose ``spec``
+    records every argument and ``gym.make(env.spec)`` builds it again.
+
     Args:
-        task: one of :data:`DMC_TASKS`, e.g. ``"walker-run"``.
+        task: one of :data:`DMC_TASKS`, e.g. ``"walker-run"``, or any spelling
+            :func:`resolve_dmc_task` accepts (``"DMC/walker-run-v0"``,
+            ``"walker_run"``, ...).
         seed: seed of the task's random state (initial states); ``None`` draws
             one from the OS. ``reset(seed=...)`` re-seeds it later.
         action_repeat: control steps per agent step; rewards are summed.
         time_limit: episode length in control steps (1000 = 500 agent steps
             with the default action repeat).
+        render_mode: ``None`` (training) or ``"rgb_array"``; rendering needs
+            ``MUJOCO_GL=egl`` (or ``osmesa``) exported before the process starts.
+        **kwargs: further :class:`DMCEnv` arguments (``render_height``,
+            ``render_width``, ``camera_id``).
 
     Returns:
         A :class:`DMCEnv` with a ``Dict(vector=Box(-inf, inf, (n,), float32))``
         observation space and a ``Box(-1, 1, (k,), float32)`` action space.
 
     Raises:
-        ValueError: if ``task`` is not one of :data:`DMC_TASKS`.
+        ValueError: if ``task`` names no DMC task.
     """
-    return DMCEnv(task, seed=seed, action_repeat=action_repeat, time_limit=time_limit)
+    env_id = dmc_env_id(task)
+    register_dmc_envs()
+    return gym.make(
+        env_id,
+        disable_env_checker=True,
+        seed=seed,
+        action_repeat=action_repeat,
+        time_limit=time_limit,
+        render_mode=render_mode,
+        **kwargs,
+    )
+
+
+register_dmc_envs()

@@ -1,5 +1,6 @@
-"""One entry point for every environment: Atari games by short name, DMC tasks
-by ``domain-task``, Craftax by its id, anything else through ``gymnasium.make``.
+"""One entry point for every environment: Atari games by name (any game ale-py
+ships), DMC tasks by ``domain-task``, Craftax by its id, anything else through
+``gymnasium.make``.
 
 Every environment comes back with a canonical dict observation space (see
 :mod:`simulus.spec`) and Discrete or [-1, 1] Box actions.
@@ -20,8 +21,9 @@ from .spaces import CanonicalObservation, RescaleActions, action_spec_from_space
 class EnvConfig:
     """Which environment to run.
 
-    id: an Atari-100K game (``Breakout``), a DMC task (``walker-run``), a Craftax id
-      (``Craftax-Symbolic-v1``) or any registered gymnasium id (``CartPole-v1``).
+    id: an Atari game (``Breakout``, ``space_invaders``, ``ALE/Pong-v5``: any game ale-py
+      ships, with the Atari 100K protocol), a DMC task (``walker-run``, ``DMC/walker-run-v0``),
+      a Craftax id (``Craftax-Symbolic-v1``) or any registered gymnasium id (``CartPole-v1``).
     kwargs: extra keyword arguments for the maker.
     """
 
@@ -43,15 +45,59 @@ def _dmc_tasks() -> tuple[str, ...]:
     return DMC_TASKS
 
 
-def benchmark_of(env_id: str) -> str:
-    """``atari``, ``dmc``, ``craftax`` or ``gym``."""
-    if env_id in _atari_games():
-        return "atari"
-    if env_id in _dmc_tasks():
+def _atari_game(env_id: str) -> str | None:
+    """The ALE short name ``env_id`` names (any ALE game, any spelling), else None."""
+    try:
+        from .atari import is_atari_100k_game, resolve_atari_game
+    except ImportError:  # pragma: no cover - opencv/ale-py missing
+        return None
+    if not is_atari_100k_game(env_id) and env_id in gym.registry and not env_id.startswith("ALE/"):
+        return None  # a registered non-ALE gymnasium env (CartPole-v1, ...)
+    try:
+        return resolve_atari_game(env_id)
+    except ValueError:
+        return None
+
+
+def _dmc_task(env_id: str) -> str | None:
+    from .dmc import resolve_dmc_task
+
+    return resolve_dmc_task(env_id)
+
+
+def env_kind(env_id: str) -> str:
+    """Which maker builds ``env_id``: ``atari`` (every game ale-py ships, any spelling:
+    ``Breakout``, ``space_invaders``, ``ALE/Pong-v5``), ``dmc``, ``craftax`` or ``gym``."""
+    if _dmc_task(env_id) is not None:
         return "dmc"
     if env_id.startswith("Craftax"):
         return "craftax"
+    if _atari_game(env_id) is not None:
+        return "atari"
     return "gym"
+
+
+def canonical_env_id(env_id: str) -> str:
+    """The id as runs and reports name it: ``breakout`` -> ``Breakout``, ``DMC/walker-run-v0``
+    -> ``walker-run``; other ids unchanged."""
+    kind = env_kind(env_id)
+    if kind == "atari":
+        return _atari_game(env_id) or env_id
+    if kind == "dmc":
+        return _dmc_task(env_id) or env_id
+    return env_id
+
+
+def benchmark_of(env_id: str) -> str:
+    """The benchmark whose scores a run of ``env_id`` reports: ``atari`` (the 26 games
+    of Atari 100K, human-normalised), ``dmc``, ``craftax``, or ``gym`` (raw returns:
+    every other env, other ALE games included)."""
+    kind = env_kind(env_id)
+    if kind == "atari":
+        from .atari import is_atari_100k_game
+
+        return "atari" if is_atari_100k_game(env_id) else "gym"
+    return kind
 
 
 def _gymnasium_env(env_id: str, **kwargs) -> gym.Env:
@@ -60,7 +106,8 @@ def _gymnasium_env(env_id: str, **kwargs) -> gym.Env:
     register_smoke_envs()  # the JAX-free multi-modal smoke environment (simulus/MultiModalSmoke-v0)
     if env_id not in gym.registry:
         raise ValueError(
-            f"unknown environment id {env_id!r}. Use an Atari-100K game ({', '.join(_atari_games()[:4])}, ...), "
+            f"unknown environment id {env_id!r}. Use an Atari game ({', '.join(_atari_games()[:4])}, ..., "
+            "any game ale-py ships), "
             f"a DMC task ({', '.join(_dmc_tasks()[:3])}, ...), Craftax-Symbolic-v1, or a registered gymnasium id; "
             "list those with: python -c \"import gymnasium; gymnasium.pprint_registry()\"")
     env = gym.make(env_id, **kwargs)
@@ -73,7 +120,7 @@ def _gymnasium_env(env_id: str, **kwargs) -> gym.Env:
 
 def make_env(cfg: EnvConfig, *, train: bool = True, seed: int | None = None) -> gym.Env:
     """Build the environment; ``train`` selects training-time or test-time wrappers."""
-    kind = benchmark_of(cfg.id)
+    kind = env_kind(cfg.id)
     if kind == "atari":
         from .atari import make_atari_env
 

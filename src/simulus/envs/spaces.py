@@ -50,7 +50,7 @@ def action_spec_from_space(space: spaces.Space) -> ActionSpec:
         f"unsupported action space {space}: Simulus takes Discrete(n) or a 1-D Box of continuous actions")
 
 
-class CanonicalObservation(gym.ObservationWrapper):
+class CanonicalObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     """Maps a gymnasium observation space to the canonical dict:
 
     * ``Box`` uint8 ``(H, W, 3)`` -> ``image``; any other ``Box`` -> ``vector`` (flattened);
@@ -63,7 +63,8 @@ class CanonicalObservation(gym.ObservationWrapper):
     """
 
     def __init__(self, env: gym.Env):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ObservationWrapper.__init__(self, env)
         self._plan = self._make_plan(env.observation_space)
         out: dict[str, spaces.Space] = {}
         vec = [p for p in self._plan if p[1] == "vector"]
@@ -139,11 +140,12 @@ class CanonicalObservation(gym.ObservationWrapper):
         return {k: out[k] for k in MODALITY_ORDER if k in out}
 
 
-class RescaleActions(gym.ActionWrapper):
+class RescaleActions(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """Agents act in [-1, 1]; the wrapped env's finite Box bounds are restored here."""
 
     def __init__(self, env: gym.Env):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ActionWrapper.__init__(self, env)
         box = env.action_space
         if not (np.all(np.isfinite(box.low)) and np.all(np.isfinite(box.high))):
             raise UnsupportedSpaceError(f"continuous action space needs finite bounds, got {box}")

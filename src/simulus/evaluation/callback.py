@@ -11,6 +11,7 @@ import numpy as np
 import torch
 import yaml
 
+from ..envs.registry import canonical_env_id
 from .evaluator import run_episodes
 from .results import DEFAULT_VARIANT, write_result
 
@@ -92,7 +93,7 @@ class EvaluationCallback(pl.Callback):
         dm = trainer.datamodule
         config_file = run_dir / "config.yaml"
         config = yaml.safe_load(config_file.read_text()) if config_file.exists() else dict(pl_module.hparams)
-        return write_result(run_dir, benchmark=dm.benchmark, env_id=dm.env_cfg.id, seed=int(dm.seed),
+        return write_result(run_dir, benchmark=dm.benchmark, env_id=canonical_env_id(dm.env_cfg.id), seed=int(dm.seed),
                             variant=self.variant or getattr(pl_module, "variant", DEFAULT_VARIANT), env_steps=int(dm.env_steps), final_returns=self.final_returns,
                             eval_curve=self.curve, wall_time_s=float(time.time() - self._t0), config=config)
 
