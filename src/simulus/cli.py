@@ -7,7 +7,7 @@
 
 ``fit``/``validate``/``test`` are LightningCLI subcommands (``--print_config``
 reproduces a run's config). A run writes to ``trainer.default_root_dir``
-(default ``runs/<benchmark>/<env id>/seed_<seed>``): TensorBoard logs, the
+(default ``runs/<env kind>/<env id>/seed_<seed>``): TensorBoard logs, the
 config, and ``checkpoints/last.ckpt``, which ``--ckpt_path last`` resumes.
 """
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import sys
 import zipfile
+from pathlib import Path
 
 from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 from jsonargparse import Namespace
@@ -23,7 +24,7 @@ from lightning.pytorch.cli import LightningCLI
 
 from .agent import SimulusAgent
 from .data.datamodule import ReplayDataModule
-from .envs.registry import benchmark_of
+from .envs.registry import canonical_env_id, env_kind
 
 
 class PhaseProgressBar(TQDMProgressBar):
@@ -40,7 +41,7 @@ class PhaseProgressBar(TQDMProgressBar):
 
 
 def default_run_dir(env_id: str, seed) -> str:
-    return os.path.join("runs", benchmark_of(env_id), env_id, f"seed_{seed}")
+    return os.path.join("runs", env_kind(env_id), canonical_env_id(env_id).replace("/", "_"), f"seed_{seed}")
 
 
 _UNUSED_OK = {"ddp": "ddp_find_unused_parameters_true", "ddp_spawn": "ddp_spawn_find_unused_parameters_true"}
@@ -118,13 +119,78 @@ class SimulusCLI(LightningCLI):
                                  "init_args": {"save_dir": trainer["default_root_dir"], "name": "", "version": ""}}
 
 
+BASE_KEY = "_base_"
+
+
+def _merge(base: dict, override: dict) -> dict:
+    """``override`` on top of ``base``: mappings merge key by key, anything else replaces."""
+    out = dict(base)
+    for key, value in override.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def load_config_file(path, _seen: tuple = ()) -> dict:
+    """Read a YAML config, with its ``_base_`` chain merged in.
+
+    ``_base_: base.yaml`` (or a list of files, merged in order) names configs,
+    relative to this file, that this one extends: its own keys win, mappings merge
+    key by key, lists and other values replace. A YAML error names the file."""
+    import yaml
+
+    path = Path(path).resolve()
+    if path in _seen:
+        raise ValueError(f"config {path}: its {BASE_KEY} chain loops back to itself ({' -> '.join(map(str, _seen))})")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ValueError(f"config {path} is not valid YAML: {err}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"config {path} must be a mapping of keys (fit's --config), not a {type(data).__name__}")
+    bases = data.pop(BASE_KEY, None)
+    if bases is None:
+        return data
+    merged: dict = {}
+    for base in [bases] if isinstance(bases, str) else list(bases):
+        base_path = Path(base) if Path(base).is_absolute() else path.parent / base
+        if not base_path.is_file():
+            raise FileNotFoundError(f"config {path}: {BASE_KEY} names {base_path}, which does not exist")
+        merged = _merge(merged, load_config_file(base_path, (*_seen, path)))
+    return _merge(merged, data)
+
+
+def expand_config_args(argv: list[str]) -> list[str]:
+    """Give LightningCLI the merged text of every ``--config FILE`` that has a ``_base_``
+    (jsonargparse takes a YAML string where it takes a config path); others pass as they are."""
+    import yaml
+
+    out, i = [], 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--config" and i + 1 < len(argv):
+            value, i = argv[i + 1], i + 2
+        elif arg.startswith("--config="):
+            value, i = arg.split("=", 1)[1], i + 1
+        else:
+            out.append(arg)
+            i += 1
+            continue
+        if os.path.isfile(value):
+            with open(value) as f:
+                has_base = any(line.startswith(BASE_KEY) for line in f)
+            if has_base:
+                value = yaml.safe_dump(load_config_file(value), sort_keys=False)
+        out += ["--config", value]
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "report":
         from .evaluation.report import main as report_main
 
         raise SystemExit(report_main(argv[1:]))
-    SimulusCLI(args=argv)
+    SimulusCLI(args=expand_config_args(argv))
 
 
 if __name__ == "__main__":
