@@ -39,6 +39,7 @@ def test_unsupported_observation_space_names_the_space(space):
     with pytest.raises(UnsupportedSpaceError, match="(?i)unsupported|nested") as err:
         CanonicalObservation(SpaceEnv(space))
     assert type(space).__name__ in str(err.value) or "Dict" in str(err.value)
+    assert "drop}" in str(err.value)  # and says how to declare it (tests/test_obs_mapping.py)
 
 
 def test_unsupported_action_space_names_the_space():

@@ -97,6 +97,11 @@ class SimulusCLI(LightningCLI):
         parser.link_arguments("seed_everything", "data.seed")
 
     def parse_arguments(self, parser, args) -> None:
+        if args is None or isinstance(args, (list, tuple)):  # configs that extend others (``_base_``)
+            given = list(sys.argv[1:] if args is None else args)
+            expanded = expand_config_args(given)
+            if args is not None or expanded != given:
+                args = expanded
         super().parse_arguments(parser, args)
         sub = self.config.get("subcommand")
         # before LightningCLI reads the checkpoint's hyperparameters
@@ -190,7 +195,7 @@ def main(argv: list[str] | None = None) -> None:
         from .evaluation.report import main as report_main
 
         raise SystemExit(report_main(argv[1:]))
-    SimulusCLI(args=expand_config_args(argv))
+    SimulusCLI(args=argv)
 
 
 if __name__ == "__main__":

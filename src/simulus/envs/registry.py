@@ -8,13 +8,15 @@ Every environment comes back with a canonical dict observation space (see
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 
 from ..spec import ActionSpec, ObsSpec
-from .spaces import CanonicalObservation, RescaleActions, action_spec_from_space, obs_spec_from_space
+from .spaces import (CanonicalObservation, RescaleActions, ShiftDiscreteActions, action_spec_from_space,
+                     obs_spec_from_space)
 
 
 @dataclass
@@ -25,10 +27,19 @@ class EnvConfig:
       ships, with the Atari 100K protocol), a DMC task (``walker-run``, ``DMC/walker-run-v0``),
       a Craftax id (``Craftax-Symbolic-v1``) or any registered gymnasium id (``CartPole-v1``).
     kwargs: extra keyword arguments for the maker.
+    observation: (gymnasium ids) what each key of the env's observation is, for keys the
+      automatic mapping gets wrong or cannot map: ``{key: drop}`` or ``{key: {modality:
+      grid|categorical|vector|image, vocab: ...}}``; a non-Dict observation is the key
+      ``obs``. See :mod:`simulus.envs.spaces`.
+    pixels: (gymnasium ids) observe rendered RGB frames instead, resized to ``size x size``:
+      ``{size: 64}``, optionally ``keep_state: true`` to keep the env's own observation
+      too. See :mod:`simulus.envs.pixels`.
     """
 
     id: str = "CartPole-v1"
     kwargs: dict[str, Any] = field(default_factory=dict)
+    observation: dict[str, Any] | None = None
+    pixels: dict[str, Any] | None = None
 
 
 def _atari_games() -> tuple[str, ...]:
@@ -100,20 +111,42 @@ def benchmark_of(env_id: str) -> str:
     return kind
 
 
-def _gymnasium_env(env_id: str, **kwargs) -> gym.Env:
+# Gymnasium ids registered on importing a package: id prefix -> (package, the extra that installs it).
+_PLUGIN_IDS = {"MiniGrid-": ("minigrid", "minigrid"), "BabyAI-": ("minigrid", "minigrid")}
+
+
+def _register_plugin_envs(env_id: str) -> None:
+    for prefix, (package, extra) in _PLUGIN_IDS.items():
+        if env_id.startswith(prefix) and env_id not in gym.registry:
+            try:
+                importlib.import_module(package)
+            except ImportError as err:
+                raise ImportError(f"{env_id!r} needs the {package} package: pip install 'simulus[{extra}]'") from err
+
+
+def _gymnasium_env(env_id: str, observation: dict[str, Any] | None = None, pixels: dict[str, Any] | None = None,
+                   **kwargs) -> gym.Env:
     from .smoke import register_smoke_envs
 
     register_smoke_envs()  # the JAX-free multi-modal smoke environment (simulus/MultiModalSmoke-v0)
+    _register_plugin_envs(env_id)  # MiniGrid-*, BabyAI-*: registered by importing minigrid
     if env_id not in gym.registry:
         raise ValueError(
             f"unknown environment id {env_id!r}. Use an Atari game ({', '.join(_atari_games()[:4])}, ..., "
             "any game ale-py ships), "
             f"a DMC task ({', '.join(_dmc_tasks()[:3])}, ...), Craftax-Symbolic-v1, or a registered gymnasium id; "
             "list those with: python -c \"import gymnasium; gymnasium.pprint_registry()\"")
-    env = gym.make(env_id, **kwargs)
-    env = CanonicalObservation(env)
+    if pixels is not None:
+        from .pixels import make_pixel_env
+
+        env = make_pixel_env(env_id, pixels, **kwargs)
+    else:
+        env = gym.make(env_id, **kwargs)
+    env = CanonicalObservation(env, observation=observation)
     if isinstance(env.action_space, gym.spaces.Box):
         env = RescaleActions(env)
+    elif isinstance(env.action_space, gym.spaces.Discrete) and int(env.action_space.start) != 0:
+        env = ShiftDiscreteActions(env)
     action_spec_from_space(env.action_space)  # fails early on unsupported action spaces
     return env
 
@@ -121,6 +154,9 @@ def _gymnasium_env(env_id: str, **kwargs) -> gym.Env:
 def make_env(cfg: EnvConfig, *, train: bool = True, seed: int | None = None) -> gym.Env:
     """Build the environment; ``train`` selects training-time or test-time wrappers."""
     kind = env_kind(cfg.id)
+    if kind != "gym" and (cfg.observation is not None or cfg.pixels is not None):
+        raise ValueError(f"env.observation and env.pixels apply to generic gymnasium ids; {cfg.id!r} is built by the "
+                         f"{kind} maker, which already gives canonical observations")
     if kind == "atari":
         from .atari import make_atari_env
 
@@ -134,7 +170,7 @@ def make_env(cfg: EnvConfig, *, train: bool = True, seed: int | None = None) -> 
 
         env = make_craftax_env(cfg.id, seed=seed, **cfg.kwargs)
     else:
-        env = _gymnasium_env(cfg.id, **cfg.kwargs)
+        env = _gymnasium_env(cfg.id, observation=cfg.observation, pixels=cfg.pixels, **cfg.kwargs)
         if seed is not None:
             env.action_space.seed(seed)
     return env

@@ -1,0 +1,58 @@
+# The learning suite's shared small base (benchmarks/learning_suite.py): one
+# configuration for every task, as the paper uses one per benchmark. A task's file
+# (`_base_: base.yaml`) sets only what its environment dictates: the env id and its
+# modality mapping, the budget, and what the paper's benchmark configs vary per
+# benchmark. Model sizes, schedule ratios, learning rates and horizons live here.
+#   simulus fit --config configs/suite/cartpole.yaml
+seed_everything: 0
+trainer:
+  max_epochs: 50
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 50
+  callbacks:
+    - class_path: simulus.evaluation.callback.EvaluationCallback
+      init_args: {every_n_epochs: 5, episodes: 8, final_episodes: 100, num_envs: 10, temperature: 0.5}
+data:
+  epsilon: 0.01
+  temperature: 1.0
+  priority: {enabled: true, alpha: 0.3, initial: 10.0}
+model:
+  schedule:
+    env_steps_per_epoch: 400
+    collection_epochs: 50
+    tokenizer: {steps: 40, batch_size: 64, start_after: 0}   # image tasks only (nothing to train otherwise)
+    world_model: {steps: 40, batch_size: 32, start_after: 1}
+    controller: {steps: 40, batch_size: 64, start_after: 2}
+  tokenizer:
+    # a small VQ-VAE for 64x64 frames: 3 downsamplings -> 8x8 = 64 tokens of 64 codes;
+    # embed_dim = the WM d_model (the codebook vectors are the WM image-token embeddings)
+    image: {base_channels: 16, channel_mult: [1, 2, 4, 4], embed_dim: 64, codebook_size: 64, perceptual_weight: 0.0}
+  world_model:
+    retnet:
+      d_model: 64
+      num_layers: 2
+      num_heads: 2
+      dropout: 0.1
+      decay_blocks: [4.0, 16.0]
+      chunk_blocks: 1   # exact for any value (tests); 1 block is the fastest on CPU
+    ensemble_size: 4
+    context: 2
+    segment_blocks: 10
+  controller:
+    lstm_dim: 128
+    fuser: [128]
+    shared_backbone: true
+    image_channels: [32, 16]
+    gamma: 0.99
+    lam: 0.95
+    entropy_weight: 0.001
+  imagination:
+    horizon: 15
+    burn_in: 5
+    reward_extrinsic: 1.0
+    reward_intrinsic: 1.0
+  optim:
+    tokenizer: {lr: 0.0003, weight_decay: 0.01, grad_clip: 10.0}
+    world_model: {lr: 0.001, weight_decay: 0.05, grad_clip: 3.0, decay_matrices_only: true}
+    controller: {lr: 0.001, weight_decay: 0.01, grad_clip: 3.0}

@@ -1,0 +1,18 @@
+# Learning suite: CartPole-v1 from 64x64 RGB renders: the image path end to end
+# (VQ-VAE training, cached image tokens, the world model on image tokens, the
+# controller on codebook latents). Goal: final 100-episode mean >= 200 within 50K
+# env steps. Needs pygame and opencv: pip install 'simulus[pixels]'.
+#   simulus fit --config configs/suite/cartpole_pixels.yaml
+_base_: base.yaml
+trainer:
+  max_epochs: 125
+  callbacks:
+    - class_path: simulus.evaluation.callback.EvaluationCallback
+      init_args: {every_n_epochs: 10, episodes: 8, final_episodes: 100, num_envs: 10, temperature: 0.5}
+data:
+  env:
+    id: CartPole-v1
+    pixels: {size: 64}
+model:
+  schedule:
+    collection_epochs: 125   # 125 x 400 = 50K env steps
