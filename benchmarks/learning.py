@@ -37,6 +37,10 @@ def main() -> None:
     rows = []
     for seed in args.seeds:
         run_dir = Path(args.root) / Path(args.config).stem / f"seed_{seed}"
+        if run_dir.exists():  # an earlier run of this benchmark: keep it, train anew
+            aside = run_dir.with_name(f"{run_dir.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+            run_dir.rename(aside)
+            print(f"seed {seed}: moved the previous run to {aside}", flush=True)
         cmd = [*simulus, "fit", "--config", args.config, "--seed_everything", str(seed),
                "--trainer.default_root_dir", str(run_dir), "--trainer.enable_progress_bar", "false", *passthrough]
         t0 = time.time()

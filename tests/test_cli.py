@@ -71,11 +71,15 @@ def test_unknown_environment_names_it(tmp_path):
 
 
 def test_inconsistent_schedule_fails_before_training(tmp_path):
-    with pytest.raises(ValueError, match="controller starts after epoch 5 but training ends at epoch 2"):
-        fit(tmp_path, "--model.schedule.controller.start_after", "5")
     with pytest.raises(ValueError, match="world_model batch of 500 is larger"):
         fit(tmp_path, "--model.schedule.world_model.batch_size", "500")
     assert not (tmp_path / "run" / "checkpoints" / "last.ckpt").exists()
+
+
+def test_short_run_warns_that_a_phase_never_starts(tmp_path):
+    with pytest.warns(UserWarning, match="controller starts after epoch 5 but training ends at epoch 2"):
+        cli = fit(tmp_path, "--model.schedule.controller.start_after", "5")
+    assert cli.trainer.current_epoch == 2 and cli.datamodule.env_steps == 80
 
 
 def test_print_config_reproduces_the_run(tmp_path, capsys):
@@ -83,3 +87,39 @@ def test_print_config_reproduces_the_run(tmp_path, capsys):
         fit(tmp_path, "--print_config")
     out = capsys.readouterr().out
     assert "env_steps_per_epoch: 40" in out and "class_path" not in out.split("model:")[1].split("\n")[0]
+
+
+def test_resume_runs_the_next_epochs_plan(tmp_path):
+    """A resumed run plans the epoch it runs (issue 12.1): no collection past
+    collection_epochs, and a phase that starts in that epoch runs."""
+    common = ["--model.schedule.collection_epochs", "2", "--model.schedule.controller.start_after", "2"]
+    first = fit(tmp_path, "--trainer.max_epochs", "2", *common)
+    assert first.datamodule.env_steps == 80
+    assert first.model.active_phases == ("world_model", "controller")  # CartPole: no tokenizer to train
+    assert first.trainer.global_step == 2 * 2  # world model only
+    resumed = fit(tmp_path, "--trainer.max_epochs", "3", *common, "--ckpt_path", "last")
+    dm, trainer = resumed.datamodule, resumed.trainer
+    assert dm.env_steps == 80 and len(dm.buffer) == 80  # epoch 3 collects nothing
+    controller_opt = trainer.optimizers[resumed.model.active_phases.index("controller")]
+    steps = [int(s["step"]) for s in controller_opt.state.values() if "step" in s]
+    assert steps and min(steps) == 2  # the controller started in epoch 3
+    assert trainer.global_step == 2 * 2 + (2 + 2)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--model.world_model.segment_blocks", "2"], r"segment_blocks \(2\) must be larger than model.world_model.context"),
+    (["--model.imagination.horizon", "0"], r"imagination.horizon \(0\) must be at least 1"),
+    (["--model.world_model.context", "0"], r"context \(0\) must be at least 1"),
+    (["--model.imagination.burn_in", "-1"], r"burn_in \(-1\) must be non-negative"),
+])
+def test_untrainable_model_settings_fail_before_training(tmp_path, flags, message):
+    with pytest.raises(ValueError, match=message):
+        fit(tmp_path, *flags)
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+@pytest.mark.parametrize("flags", [["--trainer.max_epochs", "-1", "--trainer.max_steps", "6"],
+                                   ["--trainer.max_epochs", "null", "--trainer.max_steps", "6"]])
+def test_runs_bounded_by_steps_not_epochs_are_accepted(tmp_path, flags):
+    cli = fit(tmp_path, *flags)
+    assert cli.trainer.global_step == 6

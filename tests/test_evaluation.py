@@ -96,3 +96,35 @@ def test_simulus_validate_runs_a_short_evaluation(trained, tmp_path):
     cli = SimulusCLI(args=["validate", "--config", TINY, "--trainer.default_root_dir", str(tmp_path),
                            "--ckpt_path", str(run / "checkpoints" / "last.ckpt")])
     assert "val/mean_return" in cli.trainer.callback_metrics
+
+
+def test_test_without_a_checkpoint_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="evaluates a trained agent: pass --ckpt_path"):
+        SimulusCLI(args=["test", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "r")])
+
+
+def test_fit_into_a_finished_run_without_resume_is_refused(trained):
+    _, run = trained
+    before = (run / "results.json").read_bytes()
+    with pytest.raises(ValueError, match="already holds a run .*--ckpt_path last"):
+        SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(run)])
+    assert (run / "results.json").read_bytes() == before
+
+
+def test_resuming_a_finished_run_keeps_its_result(trained):
+    _, run = trained
+    before = (run / "results.json").read_bytes()
+    SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(run), "--ckpt_path", "last"])
+    assert (run / "results.json").read_bytes() == before
+    assert not list(run.glob("results.*.json"))
+
+
+def test_a_new_result_keeps_the_previous_one(tmp_path):
+    from simulus.evaluation.results import write_result
+
+    fields = dict(benchmark="gym", env_id="CartPole-v1", seed=0, env_steps=10, eval_curve=[])
+    write_result(tmp_path, final_returns=[1.0], **fields)
+    write_result(tmp_path, final_returns=[2.0], **fields)
+    kept = list(tmp_path.glob("results.*.json"))
+    assert len(kept) == 1 and json.loads(kept[0].read_text())["final_returns"] == [1.0]
+    assert json.loads((tmp_path / "results.json").read_text())["final_returns"] == [2.0]

@@ -151,6 +151,23 @@ class SimulusAgent(pl.LightningModule):
         self.build(dm.obs_spec, dm.action_spec)
         if stage == "fit":
             self.schedule.validate(self.trainer.max_epochs, self.tokenizer.net.trainable)
+            self.validate_settings()
+
+    def validate_settings(self) -> None:
+        """Raise ValueError before training for model settings that cannot train."""
+        problems = []
+        ctx, seg = self.world_model_cfg.context, self.world_model_cfg.segment_blocks
+        if ctx < 1:
+            problems.append(f"model.world_model.context ({ctx}) must be at least 1")
+        if seg <= ctx:
+            problems.append(f"model.world_model.segment_blocks ({seg}) must be larger than model.world_model.context "
+                            f"({ctx}): the world model learns from the blocks after the context, so there would be none")
+        if self.imagination.horizon < 1:
+            problems.append(f"model.imagination.horizon ({self.imagination.horizon}) must be at least 1 step")
+        if self.imagination.burn_in < 0:
+            problems.append(f"model.imagination.burn_in ({self.imagination.burn_in}) must be non-negative")
+        if problems:
+            raise ValueError("inconsistent model settings: " + "; ".join(problems))
 
     @property
     def active_phases(self) -> tuple[str, ...]:
@@ -170,11 +187,11 @@ class SimulusAgent(pl.LightningModule):
                             dm.epsilon if epsilon is None else epsilon, seed)
 
     # ------------------------------------------------------------ the schedule
-    def epoch_plan(self) -> EpochPlan:
-        """This epoch's plan: collect -> tokenizer -> world model -> controller (the
-        schedule's). The DataModule yields it as phase-tagged batches, in order, and
-        :meth:`training_step` runs each on its module."""
-        return self.schedule.plan(self.current_epoch, self.tokenizer.net.trainable)
+    def epoch_plan(self, epoch: int) -> EpochPlan:
+        """Epoch ``epoch``'s plan (0-based): collect -> tokenizer -> world model ->
+        controller (the schedule's). The DataModule yields it as phase-tagged batches,
+        in order, and :meth:`training_step` runs each on its module."""
+        return self.schedule.plan(epoch, self.tokenizer.net.trainable)
 
     def collect(self, steps: int) -> None:
         dm = self.datamodule
@@ -212,7 +229,7 @@ class SimulusAgent(pl.LightningModule):
                 batch["frame_indices"].cpu().numpy(), int(self.tokenizer.version),
                 lambda frames: self.tokenizer.net.encode_images(frames.to(self.device))).to(self.device)}
         if phase == "controller":
-            out, _ = module.compute_loss(batch, critic_only=self.epoch_plan().critic_only)
+            out, _ = module.compute_loss(batch, critic_only=bool(batch.get("critic_only", False)))
         else:
             out = module.compute_loss(batch)
         opts = self.optimizers()

@@ -80,6 +80,23 @@ def check_checkpoint(path) -> None:
                          "use the checkpoints/last.ckpt of a run, or --ckpt_path last to resume")
 
 
+def check_run_dir(subcommand: str | None, root, ckpt_path) -> None:
+    """Never lose a run's results or checkpoints: ``fit`` without ``--ckpt_path`` into a
+    directory that holds a run is refused, and so are ``test`` / ``validate`` without a
+    checkpoint (they would score an untrained agent)."""
+    root = Path(root)
+    if subcommand in ("test", "validate") and ckpt_path is None:
+        raise ValueError(f"simulus {subcommand} evaluates a trained agent: pass --ckpt_path "
+                         f"(e.g. {root / 'checkpoints' / 'last.ckpt'}, or 'last' for the newest in the run directory)")
+    if subcommand == "fit" and ckpt_path is None:
+        existing = [p for p in (root / "results.json", root / "checkpoints") if p.exists()
+                    and (p.is_file() or any(p.glob("*.ckpt")))]
+        if existing:
+            raise ValueError(f"run directory {root} already holds a run ({', '.join(p.name for p in existing)}): "
+                             "resume it with --ckpt_path last, or start a new run in another directory "
+                             "(--trainer.default_root_dir, or another --seed_everything); nothing was overwritten")
+
+
 class SimulusCLI(LightningCLI):
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("save_config_kwargs", {"overwrite": True})
@@ -113,6 +130,7 @@ class SimulusCLI(LightningCLI):
         trainer = cfg["trainer"]
         if trainer.get("default_root_dir") in (None, "", "."):
             trainer["default_root_dir"] = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
+        check_run_dir(self.subcommand, trainer["default_root_dir"], cfg.get("ckpt_path"))
         trainer["strategy"] = ddp_strategy(trainer.get("strategy"), trainer.get("devices"), trainer.get("num_nodes"))
         if trainer.get("enable_progress_bar") is not False:
             callbacks = list(trainer.get("callbacks") or [])

@@ -7,6 +7,7 @@ config values (``model.schedule`` in the YAML files), not constants in code.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 
@@ -48,8 +49,9 @@ class Schedule:
     def total_env_steps(self) -> int:
         return self.env_steps_per_epoch * self.collection_epochs
 
-    def validate(self, max_epochs: int, tokenizer_trainable: bool = True) -> None:
-        """Raise ValueError before training for values that cannot work."""
+    def validate(self, max_epochs: int | None, tokenizer_trainable: bool = True) -> None:
+        """Raise ValueError before training for values that cannot work; warn about a
+        phase that never starts within ``max_epochs`` (None or -1: no epoch limit)."""
         problems = []
         if self.env_steps_per_epoch < 1:
             problems.append("env_steps_per_epoch must be at least 1")
@@ -62,8 +64,10 @@ class Schedule:
             if cfg.steps < 0 or cfg.batch_size < 1 or cfg.start_after < 0:
                 problems.append(f"{name}: steps, batch_size and start_after must be non-negative (batch >= 1)")
                 continue
-            if cfg.steps and cfg.start_after >= max_epochs:
-                problems.append(f"{name} starts after epoch {cfg.start_after} but training ends at epoch {max_epochs}")
+            if cfg.steps and max_epochs is not None and 0 <= max_epochs <= cfg.start_after:
+                # a short run (a smoke test, world-model pre-training) is allowed: say so, don't refuse
+                warnings.warn(f"{name} starts after epoch {cfg.start_after} but training ends at epoch {max_epochs}: "
+                              f"it will not run in this fit", UserWarning, stacklevel=2)
             available = min(cfg.start_after + 1, self.collection_epochs) * self.env_steps_per_epoch
             if cfg.steps and cfg.batch_size > available:
                 problems.append(f"{name} batch of {cfg.batch_size} is larger than the {available} steps the buffer "

@@ -94,14 +94,18 @@ class PhaseBatches(IterableDataset):
         self.dm = dm
 
     def __iter__(self) -> Iterator[dict]:
-        # Lightning may start this iterator before on_train_epoch_start (it
-        # prefetches), so the plan comes from the model for the trainer's epoch.
+        # Lightning starts this iterator before it advances ``current_epoch`` when it
+        # resumes from a checkpoint, so the epoch comes from the DataModule's own
+        # count of finished plans (saved in every checkpoint), not from the trainer.
         plan = self.dm.start_epoch()
         if plan.collect_steps:
             yield {"phase": "collect", "steps": plan.collect_steps}
         for phase, steps, batch_size in plan.phases:
             for _ in range(steps):
-                yield {"phase": phase, "batch_size": batch_size}
+                yield {"phase": phase, "batch_size": batch_size, "critic_only": plan.critic_only}
+        # every tag handed out: Lightning's prefetch gets here during the epoch's last
+        # step, before the epoch-end checkpoint, which so records the next epoch
+        self.dm.planned_epochs = plan.epoch + 1
 
 
 class ReplayDataModule(pl.LightningDataModule):
@@ -128,6 +132,7 @@ class ReplayDataModule(pl.LightningDataModule):
         self.env = None
         self.buffer: ReplayBuffer | None = None
         self.segment_lengths: dict[str, int] = {}
+        self.planned_epochs = 0  # epochs whose plan was handed out in full: the next epoch to plan (0-based)
         self.env_steps = 0  # global: all ranks together (the budget the schedule counts)
         self.local_env_steps = 0  # this rank's share
         self.episodes = 0
@@ -177,15 +182,17 @@ class ReplayDataModule(pl.LightningDataModule):
         return finished
 
     def start_epoch(self) -> EpochPlan:
-        """Ask the model (SimulusAgent) for this epoch's plan and segment lengths."""
+        """Ask the model (SimulusAgent) for the plan of the next epoch (0-based
+        ``planned_epochs``) and the segment lengths."""
         model = self.trainer.lightning_module
         self.segment_lengths = dict(model.segment_lengths())
-        return model.epoch_plan()
+        return model.epoch_plan(self.planned_epochs)
 
     def on_before_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         if batch.get("phase") in ("tokenizer", "world_model", "controller") and "batch_size" in batch:
             # the schedule's batch sizes are global: each rank samples its share of its own shard
-            return self.sample(batch["phase"], max(1, self.share(batch["batch_size"])), self.segment_lengths)
+            sampled = self.sample(batch["phase"], max(1, self.share(batch["batch_size"])), self.segment_lengths)
+            return {**sampled, "critic_only": bool(batch.get("critic_only", False))}
         return batch
 
     def sample(self, phase: str, batch_size: int, lengths: dict[str, int]) -> dict:
@@ -224,7 +231,7 @@ class ReplayDataModule(pl.LightningDataModule):
         Several: Lightning writes the checkpoint from rank 0 only, so each rank writes
         its own shard next to it (``<run>/replay/rank<r>.pt``) and the checkpoint
         records how many there are."""
-        state = {"env_steps": self.env_steps, "world_size": self.world_size}
+        state = {"env_steps": self.env_steps, "world_size": self.world_size, "planned_epochs": self.planned_epochs}
         if self.world_size == 1:
             return {**state, **self._local_state()}
         path = self.shard_path()
@@ -233,6 +240,10 @@ class ReplayDataModule(pl.LightningDataModule):
         torch.save(self._local_state(), tmp)
         os.replace(tmp, path)
         return {**state, "shards": [str(self.shard_path(r).resolve()) for r in range(self.world_size)]}
+
+    def _saved_epoch_fallback(self) -> int:
+        trainer = self.trainer
+        return int(trainer.fit_loop.epoch_progress.current.completed) + 1 if trainer is not None else 0
 
     def load_state_dict(self, state: dict) -> None:
         self.setup()
@@ -256,5 +267,7 @@ class ReplayDataModule(pl.LightningDataModule):
         # The environment cannot resume mid-episode: the stored open episode ends here.
         self.buffer.end_episode()
         self.env_steps = int(state["env_steps"])
+        # checkpoints from before this counter: the epoch after the saved one
+        self.planned_epochs = int(state.get("planned_epochs", self._saved_epoch_fallback()))
         self.local_env_steps = int(local.get("local_env_steps", self.env_steps))
         self.episodes = int(local["episodes"])

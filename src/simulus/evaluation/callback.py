@@ -7,13 +7,14 @@ import time
 from pathlib import Path
 
 import lightning.pytorch as pl
+from lightning.pytorch.utilities import rank_zero_info
 import numpy as np
 import torch
 import yaml
 
 from ..envs.registry import canonical_env_id
 from .evaluator import run_episodes
-from .results import DEFAULT_VARIANT, write_result
+from .results import DEFAULT_VARIANT, RESULT_FILENAME, write_result
 
 
 class EvaluationCallback(pl.Callback):
@@ -78,9 +79,19 @@ class EvaluationCallback(pl.Callback):
         self.write(trainer, pl_module)
         return returns
 
+    def on_train_start(self, trainer, pl_module) -> None:
+        self._start_step = trainer.global_step
+
     def on_fit_end(self, trainer, pl_module) -> None:
-        if self.final_episodes:
-            self.final_evaluation(trainer, pl_module)
+        if not self.final_episodes:
+            return
+        trained = getattr(self, "_start_step", None) is not None and trainer.global_step > self._start_step
+        if not trained and (self.run_dir(trainer) / RESULT_FILENAME).exists():
+            # resuming a finished run trains nothing: its final evaluation stands
+            rank_zero_info(f"the run in {self.run_dir(trainer)} was already finished: nothing trained, "
+                           f"its {RESULT_FILENAME} is kept (simulus test --ckpt_path ... evaluates again)")
+            return
+        self.final_evaluation(trainer, pl_module)
 
     # -------------------------------------------------------------- results
     def run_dir(self, trainer) -> Path:

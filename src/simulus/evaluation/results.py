@@ -30,7 +30,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import tempfile
+import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -185,7 +187,9 @@ def write_result(path: str | os.PathLike[str], **fields: Any) -> Path:
     """Validate ``fields`` as a result and write them to ``path`` atomically.
 
     ``format`` and ``version`` are filled in when not given, and
-    ``final_mean_return`` is computed from ``final_returns`` when absent. A
+    ``final_mean_return`` is computed from ``final_returns`` when absent. An
+    existing file is never lost: it is kept as ``results.<its UTC mtime>.json``
+    (which reports do not collect) and the new result takes its name. A
     ``path`` that is a directory or does not end in ``.json`` is taken as the run
     directory: the file is written as ``path/results.json``.
 
@@ -211,6 +215,16 @@ def write_result(path: str | os.PathLike[str], **fields: Any) -> Path:
             # not lose the result of a finished run.
             json.dump(result, f, indent=2, default=str)
             f.write("\n")
+        if path.exists():  # a newer evaluation of the run: keep the earlier one beside it
+            stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(path.stat().st_mtime))
+            kept = path.with_name(f"{path.stem}.{stamp}{path.suffix}")
+            n = 1
+            while kept.exists():
+                kept, n = path.with_name(f"{path.stem}.{stamp}-{n}{path.suffix}"), n + 1
+            try:
+                os.link(path, kept)
+            except OSError:  # a filesystem without hard links
+                shutil.copy2(path, kept)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
