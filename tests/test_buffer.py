@@ -164,3 +164,49 @@ def test_cached_tokens_equal_direct_encoding_in_training(tmp_path):
     idx = np.nonzero(fresh)[0][:16]
     direct = agent.tokenizer.net.encode({"image": torch.from_numpy(buf.data["obs/image"][idx])})["image"]
     torch.testing.assert_close(torch.from_numpy(buf._tokens[idx].astype(np.int64)), direct)
+
+
+class _FlakyEnv:
+    """A stand-in env whose step ``bad_at`` returns a bad reward or observation."""
+
+    def __init__(self, bad_at: int, what: str):
+        self.bad_at, self.what, self.t = bad_at, what, 0
+        self.spec = None
+
+    def reset(self, seed=None):
+        self.t = 0
+        return {"vector": np.zeros(3, np.float32)}, {}
+
+    def step(self, action):
+        self.t += 1
+        obs, reward = {"vector": np.zeros(3, np.float32)}, 1.0
+        if self.t == self.bad_at:
+            if self.what == "reward":
+                reward = float("nan")
+            elif self.what == "inf_reward":
+                reward = float("inf")
+            else:
+                obs["vector"][1] = np.nan
+        return obs, reward, False, False, {}
+
+
+@pytest.mark.parametrize("what, message", [("reward", r"non-finite reward nan at step 3"),
+                                           ("inf_reward", r"non-finite reward inf at step 3"),
+                                           ("obs", r"non-finite observation 'vector' at flat index \[1\]")])
+def test_collector_names_non_finite_env_values(what, message):
+    from simulus.data.datamodule import Collector
+    from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
+
+    buffer = ReplayBuffer(ObsSpec((ModalitySpec("vector", (3,)),)), ActionSpec("discrete", 2), PriorityConfig())
+
+    class Zero:
+        def reset(self):
+            pass
+
+        def act(self, obs):
+            return 0
+
+    collector = Collector(_FlakyEnv(3, what), buffer, seed=0)
+    with pytest.raises(ValueError, match=message):
+        collector.collect(Zero(), 10)
+    assert len(buffer) == 2  # nothing non-finite was stored

@@ -128,3 +128,48 @@ def test_a_new_result_keeps_the_previous_one(tmp_path):
     kept = list(tmp_path.glob("results.*.json"))
     assert len(kept) == 1 and json.loads(kept[0].read_text())["final_returns"] == [1.0]
     assert json.loads((tmp_path / "results.json").read_text())["final_returns"] == [2.0]
+
+
+def test_test_episodes_of_an_env_without_time_limit_are_capped(monkeypatch):
+    import gymnasium as gym
+
+    from simulus.evaluation import evaluator
+
+    class Endless(gym.Env):
+        observation_space = gym.spaces.Dict({"vector": gym.spaces.Box(-1, 1, (2,), np.float32)})
+        action_space = gym.spaces.Discrete(2)
+
+        def reset(self, *, seed=None, options=None):
+            return {"vector": np.zeros(2, np.float32)}, {}
+
+        def step(self, action):
+            return {"vector": np.zeros(2, np.float32)}, 1.0, False, False, {}
+
+    class Policy:
+        class state:  # noqa: N801 - the acting policy's per-env state, here nothing
+            @staticmethod
+            def select(rows):
+                return Policy.state
+
+        def reset(self, row=None):
+            pass
+
+        def act_batch(self, batch):
+            return np.zeros(len(batch["vector"]), np.int64)
+
+    class Agent:
+        training = False
+
+        def eval(self):
+            pass
+
+        def train(self, mode=True):
+            pass
+
+        def policy(self, **kw):
+            return Policy()
+
+    monkeypatch.setattr(evaluator, "DEFAULT_STEP_CAP", 25)
+    with pytest.warns(UserWarning, match="no episode time limit"):
+        returns = evaluator.run_episodes(Agent(), lambda s: Endless(), episodes=2, num_envs=2)
+    assert returns == [25.0, 25.0]

@@ -4,6 +4,7 @@ TensorBoard's code path), on a tiny Atari run."""
 import json
 from pathlib import Path
 
+import pytest
 import torch
 
 from simulus.cli import SimulusCLI
@@ -37,3 +38,22 @@ def test_notebooks_are_valid_json():
     for nb in (ROOT / "notebooks").glob("*.ipynb"):
         data = json.loads(nb.read_text())
         assert data["nbformat"] == 4 and any(c["cell_type"] == "code" for c in data["cells"])
+
+
+def test_load_run_refuses_a_checkpoint_that_would_run_code(tmp_path):
+    """``torch.load(weights_only=True)``: a pickled object that executes on load is refused."""
+    import pickle
+
+    from simulus.visualize import load_run
+
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    bad = tmp_path / "evil.ckpt"
+    torch.save({"state_dict": {}, "x": Payload()}, bad, pickle_protocol=pickle.HIGHEST_PROTOCOL)
+    with pytest.raises(pickle.UnpicklingError):
+        load_run(str(ROOT / "configs" / "tiny.yaml"), str(bad))
+    assert not marker.exists()

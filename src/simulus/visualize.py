@@ -20,7 +20,7 @@ def load_run(config: str, checkpoint: str, *overrides: str):
     agent, dm = cli.model, cli.datamodule
     dm.setup()
     agent.build(dm.obs_spec, dm.action_spec)
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = torch.load(checkpoint, map_location="cpu", weights_only=True)  # tensors and plain data only: a checkpoint cannot run code
     agent.load_state_dict(state["state_dict"])
     dm.load_state_dict(state[type(dm).__qualname__])
     agent.eval()

@@ -14,6 +14,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset
 
 from ..envs.registry import EnvConfig, benchmark_of, env_specs, make_env
+from ..envs.spaces import check_finite
 from ..schedule import EpochPlan
 from .buffer import PriorityConfig, ReplayBuffer
 
@@ -50,6 +51,7 @@ class Collector:
 
     def _reset(self, policy: Policy, out: Collected) -> None:
         self._obs, info = self.env.reset(seed=self.seed if self._resets == 0 else None)
+        check_finite(self.env, self._obs, 0.0, 0)
         if "game_return" in info:  # the game ended inside the reset (Atari's soft reset)
             out.games.append((float(info["game_return"]), int(info["game_length"])))
         self._resets += 1
@@ -64,6 +66,7 @@ class Collector:
                 self._reset(policy, out)
             action = policy.act(self._obs)
             next_obs, reward, terminated, truncated, info = self.env.step(action)
+            check_finite(self.env, next_obs, reward, self._length + 1)
             self.buffer.add(self._obs, action, float(reward), bool(terminated), bool(truncated))
             self._return += float(info.get("raw_reward", reward))
             self._length += 1

@@ -305,6 +305,11 @@ class CraftaxEnv(gym.Env):
         return self._achievement_names
 
     # ----------------------------------------------------------- gymnasium
+    @property
+    def max_episode_steps(self) -> int:
+        """craftax's own step limit (``EnvParams.max_timesteps``): episodes are truncated there."""
+        return int(self._params.max_timesteps)
+
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

@@ -417,3 +417,21 @@ class ShiftDiscreteActions(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
     def action(self, action):
         return self._start + np.int64(action)
+
+
+def check_finite(env, obs: dict, reward, episode_step: int) -> None:
+    """A NaN or infinite reward or observation value stops collection at once, naming
+    the env, the key and the step (it would otherwise crash far away, or train on it)."""
+    problems = []
+    if not np.isfinite(reward):
+        problems.append(f"reward {reward}")
+    for key, value in obs.items():
+        value = np.asarray(value)
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            bad = np.flatnonzero(~np.isfinite(value.reshape(-1)))
+            problems.append(f"observation {key!r} at flat index {bad[:5].tolist()} ({value.reshape(-1)[bad[0]]})")
+    if problems:
+        env_id = getattr(getattr(env, "spec", None), "id", None) or type(getattr(env, "unwrapped", env)).__name__
+        raise ValueError(f"environment {env_id} returned a non-finite {' and '.join(problems)} at step {episode_step} "
+                         "of an episode; Simulus trains only on finite values: fix the environment, or clip / "
+                         "replace those values in a gymnasium wrapper (data.env.id pointing at a wrapped env)")

@@ -3,9 +3,27 @@ exactly the requested number of episodes."""
 
 from __future__ import annotations
 
+import warnings
 from typing import Callable
 
 import numpy as np
+
+from ..envs.spaces import check_finite
+
+
+DEFAULT_STEP_CAP = 100_000
+"""Test-episode cap for an environment with no time limit of its own."""
+
+
+def episode_limit(env) -> int | None:
+    """The env's own episode limit in steps (gymnasium's TimeLimit, or the protocol
+    wrappers' ``max_episode_steps``), or None when it has none."""
+    spec = getattr(env, "spec", None)
+    limit = getattr(spec, "max_episode_steps", None)
+    for source in (env, env.unwrapped):
+        if limit is None:  # the protocol wrappers' own limits (Atari, DMC, the smoke env's max_steps)
+            limit = getattr(source, "max_episode_steps", None) or getattr(source, "max_steps", None)
+    return int(limit) if limit else None
 
 
 def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_envs: int = 8,
@@ -22,6 +40,11 @@ def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_en
         return []
     n = min(num_envs, episodes)
     envs = [make_env(seed + i) for i in range(n)]
+    if max_steps is None and episode_limit(envs[0]) is None:
+        warnings.warn(f"the test environment has no episode time limit and no max_episode_steps was set: test episodes "
+                      f"stop after {DEFAULT_STEP_CAP} steps (EvaluationCallback max_episode_steps sets another cap)",
+                      UserWarning, stacklevel=2)
+        max_steps = DEFAULT_STEP_CAP
     was_training = agent.training
     agent.eval()
     policy = agent.policy(temperature=temperature, epsilon=0.0, seed=seed)
@@ -40,6 +63,7 @@ def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_en
             still = []
             for row, i in enumerate(active):
                 o, r, term, trunc, info = envs[i].step(actions[row])
+                check_finite(envs[i], o, info.get("raw_reward", r), int(steps[i]) + 1)
                 totals[i] += float(info.get("raw_reward", r))
                 steps[i] += 1
                 done = term or trunc or (max_steps is not None and steps[i] >= max_steps)
