@@ -53,12 +53,17 @@ def test_ddp_ranks_agree_and_share_the_budget(two_ranks):
 def test_ddp_resume_restores_each_rank_shard(two_ranks):
     root, before = two_ranks
     run = root / "ddp"
-    assert sorted(p.name for p in (run / "replay").iterdir()) == ["rank0.pt", "rank1.pt"]
+    # per rank, the shards of the last two checkpoints (after epochs 1 and 2)
+    assert sorted(p.name for p in (run / "replay").iterdir()) == [
+        "rank0-epoch000001.pt", "rank0-epoch000002.pt", "rank1-epoch000001.pt", "rank1-epoch000002.pt"]
     _, after = run_fit(run, "--model.schedule.collection_epochs", "4", "--trainer.max_epochs", "3", "--ckpt_path", "last")
     assert [p["buffer"] for p in after] == [60, 60] and all(p["env_steps"] == 120 for p in after)
     # each rank got its own shard back (its first stored observation is unchanged)
     assert [p["first_obs"] for p in after] == [p["first_obs"] for p in before]
     assert after[0]["params"] == after[1]["params"]
+    # the newest shard and the one before it are kept per rank (the last checkpoint names one of them)
+    assert sorted(p.name for p in (run / "replay").iterdir()) == [
+        "rank0-epoch000002.pt", "rank0-epoch000003.pt", "rank1-epoch000002.pt", "rank1-epoch000003.pt"]
 
 
 def test_resuming_with_another_world_size_is_a_clear_error(two_ranks):
@@ -67,3 +72,20 @@ def test_resuming_with_another_world_size_is_a_clear_error(two_ranks):
                       "--ckpt_path", "last", devices=1, check=False)
     assert proc.returncode != 0
     assert "written by 2 process(es)" in proc.stderr
+
+
+def test_a_copied_run_resumes_from_its_own_shards(two_ranks, tmp_path):
+    import shutil
+
+    root, _ = two_ranks
+    copy = tmp_path / "copy"
+    shutil.copytree(root / "ddp", copy, symlinks=True)
+    original = root / "ddp" / "replay"
+    hidden = root / "replay-hidden"
+    original.rename(hidden)  # the original run's shards are gone: only the copy's remain
+    try:
+        _, after = run_fit(copy, "--model.schedule.collection_epochs", "5", "--trainer.max_epochs", "4",
+                           "--ckpt_path", "last")
+    finally:
+        hidden.rename(original)
+    assert all(p["env_steps"] == 160 for p in after) and [p["buffer"] for p in after] == [80, 80]

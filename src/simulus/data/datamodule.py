@@ -221,10 +221,17 @@ class ReplayDataModule(pl.LightningDataModule):
         return DataLoader([] if fitting else [{"phase": "evaluate"}], batch_size=None)
 
     # ------------------------------------------------------------ checkpoints
-    def shard_path(self, rank: int | None = None) -> Path:
-        """Where rank ``rank`` keeps its replay-buffer shard under multi-process training."""
-        root = Path(self.trainer.default_root_dir) if self.trainer is not None else Path(".")
-        return root / "replay" / f"rank{self.rank if rank is None else rank}.pt"
+    SHARDS_KEPT = 2  # per rank: the newest shard, and the one the last committed checkpoint may still name
+
+    def run_root(self) -> Path:
+        return Path(self.trainer.default_root_dir) if self.trainer is not None else Path(".")
+
+    def shard_path(self, rank: int | None = None, epoch: int | None = None) -> Path:
+        """Where rank ``rank`` keeps the replay-buffer shard of the checkpoint written after
+        epoch ``epoch`` (0-based count of planned epochs) under multi-process training."""
+        rank = self.rank if rank is None else rank
+        epoch = self.planned_epochs if epoch is None else epoch
+        return self.run_root() / "replay" / f"rank{rank}-epoch{epoch:06d}.pt"
 
     def _local_state(self) -> dict:
         return {"buffer": self.buffer.state_dict(), "local_env_steps": self.local_env_steps, "episodes": self.episodes}
@@ -232,8 +239,8 @@ class ReplayDataModule(pl.LightningDataModule):
     def state_dict(self) -> dict:
         """Saved in every checkpoint. One process: the buffer is inside the checkpoint.
         Several: Lightning writes the checkpoint from rank 0 only, so each rank writes
-        its own shard next to it (``<run>/replay/rank<r>.pt``) and the checkpoint
-        records how many there are."""
+        its own shard next to it (``<run>/replay/rank<r>-epoch<e>.pt``) and the
+        checkpoint records their paths, relative to the run directory."""
         state = {"env_steps": self.env_steps, "world_size": self.world_size, "planned_epochs": self.planned_epochs}
         if self.world_size == 1:
             return {**state, **self._local_state()}
@@ -242,7 +249,13 @@ class ReplayDataModule(pl.LightningDataModule):
         tmp = path.with_suffix(".tmp")
         torch.save(self._local_state(), tmp)
         os.replace(tmp, path)
-        return {**state, "shards": [str(self.shard_path(r).resolve()) for r in range(self.world_size)]}
+        # A kill between this write and the checkpoint's leaves the previous checkpoint
+        # naming the previous shard, which is kept: older ones go.
+        for old in sorted(path.parent.glob(f"rank{self.rank}-epoch*.pt"))[:-self.SHARDS_KEPT]:
+            old.unlink(missing_ok=True)
+        # relative to the run directory, so a moved or copied run loads its own shards
+        root = self.run_root()
+        return {**state, "shards": [str(self.shard_path(r).relative_to(root)) for r in range(self.world_size)]}
 
     def _saved_epoch_fallback(self) -> int:
         trainer = self.trainer
@@ -257,9 +270,9 @@ class ReplayDataModule(pl.LightningDataModule):
                 f"resume it with the same number of processes (--trainer.devices x --trainer.num_nodes = {saved_world}), "
                 f"not {self.world_size}")
         if "shards" in state:
-            path = Path(state["shards"][self.rank])
-            if not path.exists():  # the run directory moved: look in this run's own
-                path = self.shard_path()
+            saved = Path(state["shards"][self.rank])
+            # always this run's own directory (older checkpoints stored absolute paths: use the file name)
+            path = self.run_root() / (saved if not saved.is_absolute() else Path("replay") / saved.name)
             if not path.exists():
                 raise FileNotFoundError(f"replay-buffer shard {path} of rank {self.rank} is missing; it is written next "
                                         "to the checkpoint at every save and is needed to resume")
