@@ -169,6 +169,32 @@ class SimulusAgent(pl.LightningModule):
         if problems:
             raise ValueError("inconsistent model settings: " + "; ".join(problems))
 
+    # ------------------------------------------------------------ checkpoints
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        dm = self.datamodule
+        checkpoint["simulus"] = {"env_id": dm.env_cfg.id, "obs_spec": repr(dm.obs_spec),
+                                 "action_spec": repr(dm.action_spec)}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        """A checkpoint of another environment or model size is refused, naming both sides."""
+        dm = self.datamodule
+        saved = checkpoint.get("simulus")
+        if saved is not None:
+            mine = {"env_id": dm.env_cfg.id, "obs_spec": repr(dm.obs_spec), "action_spec": repr(dm.action_spec)}
+            for key in ("obs_spec", "action_spec"):
+                if saved[key] != mine[key]:
+                    raise ValueError(f"this checkpoint was written for environment {saved['env_id']} with "
+                                     f"{key} {saved[key]}, but this run's environment {mine['env_id']} has "
+                                     f"{mine[key]}; use a checkpoint of this environment (--data.env.id)")
+        own = self.state_dict()
+        wrong = [(k, tuple(v.shape), tuple(own[k].shape)) for k, v in checkpoint.get("state_dict", {}).items()
+                 if k in own and hasattr(v, "shape") and tuple(v.shape) != tuple(own[k].shape)]
+        if wrong:
+            shown = "; ".join(f"{k}: checkpoint {a}, this model {b}" for k, a, b in wrong[:5])
+            raise ValueError(f"this checkpoint holds a model of another size ({len(wrong)} tensors differ: {shown}"
+                             f"{' ...' if len(wrong) > 5 else ''}); resume it with the model settings it was "
+                             "trained with (its config.yaml), or start a new run")
+
     @property
     def active_phases(self) -> tuple[str, ...]:
         return tuple(p for p in self.PHASES if p != "tokenizer" or self.tokenizer.net.trainable)

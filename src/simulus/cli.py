@@ -15,14 +15,16 @@ from __future__ import annotations
 
 import os
 import sys
-import zipfile
 from pathlib import Path
 
-from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
+import torch
+from lightning.pytorch.callbacks import TQDMProgressBar
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from jsonargparse import Namespace
 from lightning.pytorch.cli import LightningCLI
 
 from .agent import SimulusAgent
+from .checkpointing import AtomicCheckpointIO, RunCheckpoint, resolve_last, verify_checkpoint
 from .data.datamodule import ReplayDataModule
 from .envs.registry import canonical_env_id, env_kind
 
@@ -70,14 +72,29 @@ def ddp_strategy(strategy, devices, num_nodes):
 
 
 def check_checkpoint(path) -> None:
-    """Fail before anything runs when ``--ckpt_path`` names a file that is no checkpoint."""
+    """Fail before anything runs when ``--ckpt_path`` names a file that is no complete,
+    intact checkpoint (a truncated write, a flipped bit: every member's CRC is checked)."""
     if path in (None, "last", "best", "hpc", "registry") or not isinstance(path, (str, os.PathLike)):
         return
     if not os.path.exists(path):
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    if os.path.isfile(path) and not zipfile.is_zipfile(path):
-        raise ValueError(f"checkpoint {path} is corrupt or not a PyTorch checkpoint (not a torch.save zip archive); "
-                         "use the checkpoints/last.ckpt of a run, or --ckpt_path last to resume")
+        raise FileNotFoundError(f"checkpoint {path} does not exist" + (
+            f" (a link to {os.readlink(path)}, which is missing)" if os.path.islink(path) else ""))
+    if os.path.isfile(path):
+        problem = verify_checkpoint(path)
+        if problem is not None:
+            raise ValueError(f"checkpoint {path} is corrupt or not a PyTorch checkpoint ({problem}); use another "
+                             "checkpoint of the run, or --ckpt_path last to resume from the newest intact one")
+
+
+def _flat(tree, prefix: str = "") -> dict:
+    if isinstance(tree, Namespace):
+        tree = tree.as_dict()
+    if not isinstance(tree, dict):
+        return {prefix: tree}
+    out = {}
+    for key, value in tree.items():
+        out.update(_flat(value, f"{prefix}.{key}" if prefix else str(key)))
+    return out
 
 
 def check_run_dir(subcommand: str | None, root, ckpt_path) -> None:
@@ -105,13 +122,35 @@ class SimulusCLI(LightningCLI):
         kwargs.setdefault("auto_configure_optimizers", False)
         defaults = kwargs.setdefault("trainer_defaults", {})
         # Every epoch: the newest checkpoint (model, optimisers, replay buffer, counters)
-        # replaces the previous one, and checkpoints/last.ckpt links to it.
-        defaults.setdefault("callbacks", [ModelCheckpoint(save_last="link", save_top_k=1, every_n_epochs=1)])
+        # replaces the previous one, and checkpoints/last.ckpt links to it; crash-safe
+        # writes (see simulus.checkpointing).
+        defaults.setdefault("callbacks", [RunCheckpoint()])
+        defaults.setdefault("plugins", [AtomicCheckpointIO()])
         defaults.setdefault("num_sanity_val_steps", 0)
         super().__init__(SimulusAgent, ReplayDataModule, *args, **kwargs)
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.link_arguments("seed_everything", "data.seed")
+
+    def _parse_ckpt_path(self) -> None:
+        """LightningCLI would replace the config's and the command line's model settings by
+        the checkpoint's when ``--ckpt_path`` names a file. Here what the user wrote wins,
+        and every setting that differs from the checkpoint's is named."""
+        sub = self.config.get("subcommand")
+        if not sub:
+            return
+        cfg = self.config[sub]
+        path = cfg.get("ckpt_path")
+        if not path or not Path(path).is_file():
+            return
+        hparams = torch.load(path, weights_only=True, map_location="cpu").get("hyper_parameters") or {}
+        hparams.pop("_instantiator", None)
+        saved, given = _flat(hparams), _flat(cfg.get("model"))
+        differ = sorted(k for k in saved.keys() & given.keys() if saved[k] != given[k])
+        if differ:
+            shown = "; ".join(f"model.{k}: {given[k]!r} (checkpoint: {saved[k]!r})" for k in differ[:12])
+            rank_zero_warn(f"{len(differ)} model setting(s) differ from checkpoint {path}; the config and command "
+                           f"line win: {shown}" + (" ..." if len(differ) > 12 else ""))
 
     def parse_arguments(self, parser, args) -> None:
         if args is None or isinstance(args, (list, tuple)):  # configs that extend others (``_base_``)
@@ -121,8 +160,18 @@ class SimulusCLI(LightningCLI):
                 args = expanded
         super().parse_arguments(parser, args)
         sub = self.config.get("subcommand")
+        cfg = self.config[sub] if sub else self.config
+        if sub == "fit" and cfg.get("ckpt_path") == "last":
+            # the newest intact checkpoint of this run, not a link that may dangle or be stale
+            root = cfg["trainer"].get("default_root_dir")
+            if root in (None, "", "."):
+                root = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
+            found = resolve_last(root)
+            if found is not None:
+                rank_zero_info(f"resuming from {found}")
+                cfg["ckpt_path"] = str(found)
         # before LightningCLI reads the checkpoint's hyperparameters
-        check_checkpoint((self.config[sub] if sub else self.config).get("ckpt_path"))
+        check_checkpoint(cfg.get("ckpt_path"))
 
     def before_instantiate_classes(self) -> None:
         """Give every run a stable directory so that ``--ckpt_path last`` finds its checkpoint."""
