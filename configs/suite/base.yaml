@@ -25,9 +25,10 @@ model:
     world_model: {steps: 40, batch_size: 32, start_after: 1}
     controller: {steps: 40, batch_size: 64, start_after: 2}
   tokenizer:
-    # a small VQ-VAE for 64x64 frames: 3 downsamplings -> 8x8 = 64 tokens of 64 codes;
-    # embed_dim = the WM d_model (the codebook vectors are the WM image-token embeddings)
-    image: {base_channels: 16, channel_mult: [1, 2, 4, 4], embed_dim: 64, codebook_size: 64, perceptual_weight: 0.0}
+    # a small VQ-VAE for 64x64 frames: 4 downsamplings -> 4x4 = 16 tokens of 64 codes (the
+    # paper's 8x8 = 64 tokens make a CPU world-model step ~4x dearer); embed_dim = the WM
+    # d_model (the codebook vectors are the WM image-token embeddings)
+    image: {base_channels: 16, channel_mult: [1, 2, 4, 4, 4], embed_dim: 64, codebook_size: 64, perceptual_weight: 0.0}
   world_model:
     retnet:
       d_model: 64
