@@ -45,7 +45,7 @@ model:
     fuser: [128]
     shared_backbone: true
     image_channels: [32, 16]
-    gamma: 0.99
+    gamma: 0.997   # the paper's 0.99 weighs a failure 300 steps ahead at 5%: suite episodes last up to 500 steps
     lam: 0.95
     entropy_weight: 0.001
   imagination:
