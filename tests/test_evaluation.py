@@ -173,3 +173,18 @@ def test_test_episodes_of_an_env_without_time_limit_are_capped(monkeypatch):
     with pytest.warns(UserWarning, match="no episode time limit"):
         returns = evaluator.run_episodes(Agent(), lambda s: Endless(), episodes=2, num_envs=2)
     assert returns == [25.0, 25.0]
+
+
+def test_results_are_readable_by_others(tmp_path):
+    import os
+    import stat
+
+    from simulus.evaluation.results import write_result
+
+    old = os.umask(0o022)
+    try:
+        path = write_result(tmp_path, benchmark="gym", env_id="CartPole-v1", seed=0, env_steps=1, eval_curve=[],
+                            final_returns=[1.0])
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -152,6 +153,11 @@ def test_published_dmc_and_craftax_reports(tmp_path):
     assert craftax.methods["Simulus"].estimates["mean"].value > craftax.methods["PPO_RNN"].estimates["mean"].value
     written = write_report(craftax, tmp_path)
     assert written["sample_efficiency"].stat().st_size > 0
+    import stat
+
+    for name in ("report.md", "report.json"):  # readable by others (not mkstemp's 0600), under umask 022
+        mode = stat.S_IMODE((tmp_path / name).stat().st_mode)
+        assert mode & 0o044 == 0o044 or os.umask(os.umask(0)) & 0o044, (name, oct(mode))
 
 
 # --------------------------------------------------------------------------- (4) inputs

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from simulus.evaluation import aggregate as agg
-from simulus.evaluation.results import ResultError, find_result_files, load_result
+from simulus.evaluation.results import ResultError, find_result_files, load_result, public_file_mode
 from simulus.evaluation.scores import (
     BENCHMARKS,
     NORMALIZATION,
@@ -542,6 +542,7 @@ def build_report(
 
 def _write_text_atomic(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", suffix=".tmp", dir=path.parent)
+    os.chmod(tmp, public_file_mode())
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)

@@ -183,6 +183,13 @@ def load_result(path: str | os.PathLike[str]) -> dict[str, Any]:
     return validate_result(data, source=path)
 
 
+def public_file_mode() -> int:
+    """0644 under the usual umask 022: what ``open(..., "w")`` would give, not mkstemp's 0600."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def write_result(path: str | os.PathLike[str], **fields: Any) -> Path:
     """Validate ``fields`` as a result and write them to ``path`` atomically.
 
@@ -209,6 +216,7 @@ def write_result(path: str | os.PathLike[str], **fields: Any) -> Path:
     result = validate_result(fields, source=path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".results-", suffix=".json.tmp", dir=path.parent)
+    os.chmod(tmp, public_file_mode())  # mkstemp's 0600 would hide results from other users of the cluster
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             # default=str: a config value JSON cannot encode (a Path, an enum) must
