@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 from lightning.pytorch.callbacks import TQDMProgressBar
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from jsonargparse import Namespace
 from lightning.pytorch.cli import LightningCLI
 
@@ -262,7 +263,12 @@ def main(argv: list[str] | None = None) -> None:
         from .evaluation.report import main as report_main
 
         raise SystemExit(report_main(argv[1:]))
-    SimulusCLI(args=argv)
+    try:
+        SimulusCLI(args=argv)
+    except SIGTERMException:
+        # Lightning exits 0 on SIGTERM; a scheduler must tell a preemption from a finished run
+        sys.stderr.write("simulus: stopped by SIGTERM; the last checkpoint is intact: resume with --ckpt_path last\n")
+        raise SystemExit(143) from None
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Iterator, Protocol
 
 import lightning.pytorch as pl
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset
@@ -17,6 +18,8 @@ from ..envs.registry import EnvConfig, benchmark_of, env_specs, make_env
 from ..envs.spaces import check_finite
 from ..schedule import EpochPlan
 from .buffer import PriorityConfig, ReplayBuffer
+
+SIGTERM_EXIT = 143  # 128 + SIGTERM: what a scheduler expects of a process it terminated
 
 
 class Policy(Protocol):
@@ -58,10 +61,14 @@ class Collector:
         self._return, self._length = 0.0, 0
         policy.reset()
 
-    def collect(self, policy: Policy, steps: int) -> Collected:
-        """Run ``steps`` environment steps; returns the episodes and games they finished."""
+    def collect(self, policy: Policy, steps: int, should_stop=None) -> Collected:
+        """Run ``steps`` environment steps; returns the episodes and games they finished.
+        ``should_stop()`` true (a SIGTERM arrived) ends collection at once with
+        ``SIGTERMException``: the epoch is lost, the last checkpoint is intact."""
         out = Collected()
         for _ in range(steps):
+            if should_stop is not None and should_stop():
+                raise SIGTERMException(SIGTERM_EXIT)
             if self._obs is None:
                 self._reset(policy, out)
             action = policy.act(self._obs)
@@ -158,6 +165,10 @@ class ReplayDataModule(pl.LightningDataModule):
         rank = self.rank if rank is None else rank
         return total // self.world_size + int(rank < total % self.world_size)
 
+    def should_stop(self) -> bool:
+        """Whether Lightning received a SIGTERM (long collection and evaluation check it)."""
+        return bool(getattr(self.trainer, "received_sigterm", False))
+
     def make_env(self, train: bool = True, seed: int | None = None):
         return make_env(self.env_cfg, train=train, seed=seed)
 
@@ -178,7 +189,7 @@ class ReplayDataModule(pl.LightningDataModule):
     def collect(self, policy: Policy, steps: int) -> Collected:
         """Collect this rank's share of ``steps`` (a global count)."""
         local = self.share(steps)
-        finished = self.collector.collect(policy, local)
+        finished = self.collector.collect(policy, local, should_stop=self.should_stop)
         self.env_steps += steps
         self.local_env_steps += local
         self.episodes += len(finished.episodes)

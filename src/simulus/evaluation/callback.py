@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -15,6 +18,21 @@ import yaml
 from ..envs.registry import canonical_env_id
 from .evaluator import run_episodes
 from .results import DEFAULT_VARIANT, RESULT_FILENAME, write_result
+
+
+@contextlib.contextmanager
+def _sigterm_flag():
+    """Within the block, SIGTERM sets a flag (read by the yielded callable) instead of
+    killing the process; the previous handler comes back afterwards."""
+    received = []
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: received.append(signum))
+    try:
+        yield lambda: bool(received)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 class EvaluationCallback(pl.Callback):
@@ -44,13 +62,14 @@ class EvaluationCallback(pl.Callback):
         self._elapsed = 0.0
 
     # ----------------------------------------------------------- evaluation
-    def evaluate(self, trainer: pl.Trainer, agent, episodes: int, seed_offset: int) -> list[float]:
+    def evaluate(self, trainer: pl.Trainer, agent, episodes: int, seed_offset: int, should_stop=None) -> list[float]:
         """``episodes`` test episodes in all, split over the ranks and gathered (every
         rank gets the full list, in rank order)."""
         dm = trainer.datamodule
         base = 1_000_003 * (dm.seed + 1) + seed_offset + 10_007 * dm.rank
         local = run_episodes(agent, lambda s: dm.make_env(train=False, seed=s), dm.share(episodes), self.num_envs,
-                             self.temperature, seed=base, max_steps=self.max_episode_steps)
+                             self.temperature, seed=base, max_steps=self.max_episode_steps,
+                             should_stop=should_stop or dm.should_stop)
         if trainer.world_size == 1 or not torch.distributed.is_initialized():
             return local
         gathered: list[list[float]] = [None] * trainer.world_size  # type: ignore[list-item]
@@ -71,7 +90,11 @@ class EvaluationCallback(pl.Callback):
         pl_module.log("eval/mean_return", entry["mean_return"], on_step=False, on_epoch=True, batch_size=1)
 
     def final_evaluation(self, trainer, pl_module) -> list[float]:
-        returns = self.evaluate(trainer, pl_module, self.final_episodes, seed_offset=0)
+        # Lightning has put its SIGTERM handler away by on_fit_end: a long final
+        # evaluation watches for SIGTERM itself, so that it stays interruptible.
+        with _sigterm_flag() as stopped:
+            returns = self.evaluate(trainer, pl_module, self.final_episodes, seed_offset=0,
+                                    should_stop=lambda: stopped() or trainer.datamodule.should_stop())
         self.final_returns = returns
         if trainer.logger is not None and trainer.is_global_zero:
             trainer.logger.log_metrics({"eval/final_mean_return": float(np.mean(returns)),

@@ -27,7 +27,8 @@ def episode_limit(env) -> int | None:
 
 
 def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_envs: int = 8,
-                 temperature: float = 0.5, seed: int = 0, max_steps: int | None = None) -> list[float]:
+                 temperature: float = 0.5, seed: int = 0, max_steps: int | None = None,
+                 should_stop: Callable[[], bool] | None = None) -> list[float]:
     """Return the (raw, unclipped) returns of exactly ``episodes`` test episodes.
 
     ``make_env(seed)`` builds one test-time environment. ``num_envs`` of them run in
@@ -57,6 +58,10 @@ def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_en
         steps = np.zeros(n, dtype=np.int64)
         policy.reset()
         while active:
+            if should_stop is not None and should_stop():  # a SIGTERM: stop now, nothing to save here
+                from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+                raise SIGTERMException(143)
             batch = {k: np.stack([obs[i][k] for i in active]) for k in obs[active[0]]}
             actions = policy.act_batch(batch)
             # the policy's state rows follow ``active``; keep them aligned when envs stop
