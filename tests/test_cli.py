@@ -123,3 +123,13 @@ def test_untrainable_model_settings_fail_before_training(tmp_path, flags, messag
 def test_runs_bounded_by_steps_not_epochs_are_accepted(tmp_path, flags):
     cli = fit(tmp_path, *flags)
     assert cli.trainer.global_step == 6
+
+
+def test_help_describes_simulus_without_predict(capsys):
+    from simulus.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert out.startswith("usage: simulus") and "Simulus: a token-based world-model agent" in out
+    assert "{fit,validate,test}" in out and "predict " not in out.replace("prediction", "") and "report" in out

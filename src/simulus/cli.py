@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import torch
@@ -115,8 +116,22 @@ def check_run_dir(subcommand: str | None, root, ckpt_path) -> None:
                              "(--trainer.default_root_dir, or another --seed_everything); nothing was overwritten")
 
 
+DESCRIPTION = ("Simulus: a token-based world-model agent (RetNet world model with parallel observation "
+               "prediction, LSTM actor-critic trained in imagination) on PyTorch Lightning. Subcommands: fit "
+               "(train; --ckpt_path last resumes), validate and test (a short / the final evaluation of "
+               "--ckpt_path FILE), and report (rliable tables and plots of finished runs: simulus report --help).")
+
+
 class SimulusCLI(LightningCLI):
+    @staticmethod
+    def subcommands() -> dict[str, set[str]]:
+        """fit / validate / test (``predict`` means nothing for an RL agent)."""
+        return {name: skip for name, skip in LightningCLI.subcommands().items() if name != "predict"}
+
     def __init__(self, *args, **kwargs):
+        parser_kwargs = kwargs.setdefault("parser_kwargs", {})
+        parser_kwargs.setdefault("description", DESCRIPTION)
+        parser_kwargs.setdefault("prog", "simulus")
         kwargs.setdefault("save_config_kwargs", {"overwrite": True})
         kwargs.setdefault("seed_everything_default", 0)
         # each module has its own optimiser settings (model.optim); no --optimizer
@@ -159,7 +174,10 @@ class SimulusCLI(LightningCLI):
             expanded = expand_config_args(given)
             if args is not None or expanded != given:
                 args = expanded
-        super().parse_arguments(parser, args)
+        with warnings.catch_warnings():
+            # our own expansion of sys.argv is no mix of two argument sources
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+            super().parse_arguments(parser, args)
         sub = self.config.get("subcommand")
         cfg = self.config[sub] if sub else self.config
         if sub == "fit" and cfg.get("ckpt_path") == "last":
@@ -258,13 +276,14 @@ def expand_config_args(argv: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from_command_line = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "report":
         from .evaluation.report import main as report_main
 
         raise SystemExit(report_main(argv[1:]))
     try:
-        SimulusCLI(args=argv)
+        SimulusCLI(args=None if from_command_line else argv)
     except SIGTERMException:
         # Lightning exits 0 on SIGTERM; a scheduler must tell a preemption from a finished run
         sys.stderr.write("simulus: stopped by SIGTERM; the last checkpoint is intact: resume with --ckpt_path last\n")
