@@ -4,14 +4,14 @@ observations from any gymnasium env (``data.env.pixels``), and the space guards 
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
-from gymnasium.utils.env_checker import check_env
+
+from envcheck import assert_recreates, check_quietly
 
 from simulus.envs.registry import EnvConfig, env_specs, make_env
 from simulus.envs.spaces import (CanonicalObservation, ShiftDiscreteActions, UnsupportedSpaceError,
@@ -23,8 +23,6 @@ MINIGRID = "MiniGrid-Empty-6x6-v0"
 MINIGRID_DECL = {"image": {"modality": "grid", "vocab": [11, 6, 3]}, "direction": {"modality": "categorical"},
                  "mission": "drop"}
 MINIGRID_CLI = "{image: {modality: grid, vocab: [11, 6, 3]}, direction: {modality: categorical}, mission: drop}"
-# What the checker says about any env behind wrappers, or about unbounded vector boxes: not ours to fix.
-_EXPECTED = ("is different from the unwrapped version", "Box observation space m")
 
 
 class SpaceEnv(gym.Env):
@@ -59,30 +57,6 @@ class FixedObsEnv(SpaceEnv):
         return self.value, 0.0, False, False, {}
 
 
-def _check(env: gym.Env) -> None:
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env, skip_render_check=True)
-    unexpected = [str(w.message) for w in caught if not any(text in str(w.message) for text in _EXPECTED)]
-    assert not unexpected, unexpected
-
-
-def _assert_recreates(env: gym.Env, steps: int = 5) -> None:
-    rebuilt = gym.make(env.spec)
-    try:
-        assert type(rebuilt) is type(env)
-        assert rebuilt.observation_space == env.observation_space and rebuilt.action_space == env.action_space
-        a, _ = env.reset(seed=3)
-        b, _ = rebuilt.reset(seed=3)
-        for _ in range(steps + 1):
-            assert a.keys() == b.keys()
-            for key in a:
-                np.testing.assert_array_equal(a[key], b[key])
-            a, b = env.step(0)[0], rebuilt.step(0)[0]
-    finally:
-        rebuilt.close()
-
-
 # ---------------------------------------------------------------- MiniGrid
 @pytest.fixture
 def minigrid():
@@ -113,8 +87,8 @@ def test_minigrid_declared_maps_to_grid_and_categorical(minigrid):
 
 def test_minigrid_passes_the_checker_and_recreates(minigrid):
     env = make_env(EnvConfig(MINIGRID, observation=MINIGRID_DECL), seed=0)
-    _check(env)
-    _assert_recreates(env)
+    check_quietly(env)
+    assert_recreates(env, seed=3)
     assert env.spec.additional_wrappers[-1].kwargs == {"observation": MINIGRID_DECL}
 
 
@@ -242,8 +216,8 @@ def test_discrete_actions_with_a_start_reach_the_env_inside_its_space():
     received, own = env.unwrapped.received, env.unwrapped.action_space
     assert len(received) == 50 and all(own.contains(a) for a in received)
     assert sorted({int(a) for a in received}) == [1, 2, 3]
-    _check(env)
-    _assert_recreates(env)
+    check_quietly(env)
+    assert_recreates(env, seed=3)
     with pytest.raises(UnsupportedSpaceError, match="starts at 1.*ShiftDiscreteActions"):
         action_spec_from_space(spaces.Discrete(3, start=1))
     assert ShiftDiscreteActions(_shifted_env()).action(2) == 3
@@ -272,8 +246,8 @@ def test_pixel_cartpole_observes_resized_frames(pixel_deps):
     for _ in range(8):
         obs, *_ = env.step(1)
     assert np.abs(obs["image"].astype(int) - frame).sum() > 0  # the cart moved
-    _check(env)
-    _assert_recreates(env)
+    check_quietly(env)
+    assert_recreates(env, seed=3)
 
 
 def test_pixels_keep_state_and_bad_options(pixel_deps):
