@@ -129,8 +129,8 @@ def plot(rows: list[dict], path: Path) -> None:
         for r in (r for r in rows if r["task"] == name):
             xs = [p[0] for p in r["curve"]] + [r["env_steps"]]
             ys = [p[1] for p in r["curve"]] + [r["final_mean_return"]]
-            ax.plot(xs[:-1], ys[:-1], marker="o", ms=3, label=f"seed {r['seed']}")
-            ax.scatter(xs[-1:], ys[-1:], marker="*", s=80, zorder=3)
+            (line,) = ax.plot(xs[:-1], ys[:-1], marker="o", ms=3, label=f"seed {r['seed']}")
+            ax.scatter(xs[-1:], ys[-1:], marker="*", s=90, zorder=3, color=line.get_color(), clip_on=False)
         ax.axhline(task.goal, color="k", ls="--", lw=1, label=f"goal {task.goal:g}")
         ax.set_title(f"{name}\n({task.proves})", fontsize=9)
         ax.set_xlabel("env steps")
