@@ -27,7 +27,7 @@ from lightning.pytorch.cli import LightningCLI
 
 from .agent import SimulusAgent
 from .checkpointing import AtomicCheckpointIO, RunCheckpoint, resolve_last, verify_checkpoint
-from .data.datamodule import ReplayDataModule
+from .data.datamodule import SIGTERM_EXIT, ReplayDataModule
 from .envs.registry import canonical_env_id, env_kind
 
 
@@ -159,7 +159,8 @@ class SimulusCLI(LightningCLI):
         path = cfg.get("ckpt_path")
         if not path or not Path(path).is_file():
             return
-        hparams = torch.load(path, weights_only=True, map_location="cpu").get("hyper_parameters") or {}
+        # memory-mapped: only the small hyperparameters are read, not the replay buffer and weights
+        hparams = torch.load(path, weights_only=True, map_location="cpu", mmap=True).get("hyper_parameters") or {}
         hparams.pop("_instantiator", None)
         saved, given = _flat(hparams), _flat(cfg.get("model"))
         differ = sorted(k for k in saved.keys() & given.keys() if saved[k] != given[k])
@@ -185,12 +186,13 @@ class SimulusCLI(LightningCLI):
             root = cfg["trainer"].get("default_root_dir")
             if root in (None, "", "."):
                 root = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
-            found = resolve_last(root)
+            found = resolve_last(root)  # CRC-verified already: no second full read of the file
             if found is not None:
                 rank_zero_info(f"resuming from {found}")
                 cfg["ckpt_path"] = str(found)
-        # before LightningCLI reads the checkpoint's hyperparameters
-        check_checkpoint(cfg.get("ckpt_path"))
+        else:
+            # before LightningCLI reads the checkpoint's hyperparameters
+            check_checkpoint(cfg.get("ckpt_path"))
 
     def before_instantiate_classes(self) -> None:
         """Give every run a stable directory so that ``--ckpt_path last`` finds its checkpoint."""
@@ -287,7 +289,7 @@ def main(argv: list[str] | None = None) -> None:
     except SIGTERMException:
         # Lightning exits 0 on SIGTERM; a scheduler must tell a preemption from a finished run
         sys.stderr.write("simulus: stopped by SIGTERM; the last checkpoint is intact: resume with --ckpt_path last\n")
-        raise SystemExit(143) from None
+        raise SystemExit(SIGTERM_EXIT) from None
 
 
 if __name__ == "__main__":

@@ -61,7 +61,7 @@ def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_en
             if should_stop is not None and should_stop():  # a SIGTERM: stop now, nothing to save here
                 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-                raise SIGTERMException(143)
+                raise SIGTERMException(143)  # 128 + SIGTERM, as the collector's (data.datamodule.SIGTERM_EXIT)
             batch = {k: np.stack([obs[i][k] for i in active]) for k in obs[active[0]]}
             actions = policy.act_batch(batch)
             # the policy's state rows follow ``active``; keep them aligned when envs stop
