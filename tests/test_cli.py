@@ -54,9 +54,10 @@ def test_resume_continues_buffer_and_counters(tmp_path):
     dm = resumed.datamodule
     assert resumed.trainer.current_epoch == 3
     assert len(dm.buffer) == 120 and dm.env_steps == 120
-    # the restored part of the buffer is the saved one, and the open episode was closed on resume
+    # the restored part of the buffer is the saved one, and the open episode goes on
+    # (CartPole's state is saved with the run: tests/test_exact_resume.py)
     assert (dm.buffer.data["obs/vector"][:80] == saved_obs).all()
-    assert dm.buffer.data["episode_start"][80] == 80
+    assert dm.buffer.data["episode_start"][80] == dm.buffer.data["episode_start"][79]
 
 
 def test_unknown_config_key_names_it(tmp_path, capsys):

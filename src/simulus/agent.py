@@ -87,6 +87,22 @@ class ActingPolicy:
         action = action.cpu().numpy()
         return action.astype(np.float32) if ctrl.continuous else action.astype(np.int64)
 
+    def state_dict(self) -> dict:
+        """The generator and the recurrent state (exact resume)."""
+        from .envs.state import encode_plain
+
+        cores = None if self.state is None else [(h.cpu(), c.cpu()) for h, c in self.state.cores]
+        return {"rng": encode_plain(self.rng), "cores": cores}
+
+    def load_state_dict(self, state: dict) -> None:
+        from .envs.state import decode_plain
+        from .nn.controller import ControllerState
+
+        self.rng = decode_plain(state["rng"])
+        cores = state["cores"]
+        device = self.agent.device
+        self.state = None if cores is None else ControllerState([(h.to(device), c.to(device)) for h, c in cores])
+
     def act(self, obs: dict[str, np.ndarray]):
         """One environment: an observation without batch dimension -> one action."""
         action = self.act_batch({k: np.asarray(v)[None] for k, v in obs.items()})[0]

@@ -92,7 +92,7 @@ def _flat(tree, prefix: str = "") -> dict:
     if isinstance(tree, Namespace):
         tree = tree.as_dict()
     if not isinstance(tree, dict):
-        return {prefix: tree}
+        return {prefix: list(tree) if isinstance(tree, tuple) else tree}  # YAML has no tuples
     out = {}
     for key, value in tree.items():
         out.update(_flat(value, f"{prefix}.{key}" if prefix else str(key)))

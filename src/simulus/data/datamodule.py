@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Iterator, Protocol
 
 import lightning.pytorch as pl
+from lightning.pytorch.utilities import rank_zero_warn
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 import numpy as np
 import torch
@@ -16,6 +17,8 @@ from torch.utils.data import DataLoader, IterableDataset
 
 from ..envs.registry import EnvConfig, benchmark_of, env_specs, make_env
 from ..envs.spaces import check_finite
+from ..envs.state import capture_env_state, decode_plain, encode_plain, restore_env_state, state_support
+from ..rng import capture_rng, restore_rng
 from ..schedule import EpochPlan
 from .buffer import PriorityConfig, ReplayBuffer
 
@@ -26,6 +29,8 @@ class Policy(Protocol):
     def reset(self) -> None: ...
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray | int: ...
+
+    # optional, for exact resume: ``state_dict()`` / ``load_state_dict(state)``
 
 
 @dataclass
@@ -60,6 +65,25 @@ class Collector:
         self._resets += 1
         self._return, self._length = 0.0, 0
         policy.reset()
+
+    def state_dict(self) -> dict:
+        """The open episode and the environment's state, so that a resume continues the
+        episode exactly; ``env`` is None when the environment cannot be saved."""
+        env = capture_env_state(self.env)
+        return {"env": env, "obs": encode_plain(self._obs) if env is not None else None, "return": self._return,
+                "length": self._length, "resets": self._resets}
+
+    def load_state_dict(self, state: dict) -> str | None:
+        """Continue the saved open episode; returns why it was cut instead, if it was."""
+        self._resets = int(state["resets"])
+        if state.get("env") is None:
+            self._obs = None
+            self.buffer.end_episode()
+            return state_support(self.env) or "the checkpoint holds no environment state"
+        restore_env_state(self.env, state["env"])
+        self._obs = decode_plain(state["obs"])
+        self._return, self._length = float(state["return"]), int(state["length"])
+        return None
 
     def collect(self, policy: Policy, steps: int, should_stop=None) -> Collected:
         """Run ``steps`` environment steps; returns the episodes and games they finished.
@@ -146,6 +170,8 @@ class ReplayDataModule(pl.LightningDataModule):
         self.env_steps = 0  # global: all ranks together (the budget the schedule counts)
         self.local_env_steps = 0  # this rank's share
         self.episodes = 0
+        self._policy: Policy | None = None  # the acting policy of the last collection
+        self._policy_state: dict | None = None  # a resumed acting policy's state, applied at the next collection
 
     @property
     def benchmark(self) -> str:
@@ -189,6 +215,9 @@ class ReplayDataModule(pl.LightningDataModule):
     def collect(self, policy: Policy, steps: int) -> Collected:
         """Collect this rank's share of ``steps`` (a global count)."""
         local = self.share(steps)
+        if self._policy_state is not None and hasattr(policy, "load_state_dict"):
+            policy.load_state_dict(self._policy_state)
+        self._policy, self._policy_state = policy, None
         finished = self.collector.collect(policy, local, should_stop=self.should_stop)
         self.env_steps += steps
         self.local_env_steps += local
@@ -245,7 +274,12 @@ class ReplayDataModule(pl.LightningDataModule):
         return self.run_root() / "replay" / f"rank{rank}-epoch{epoch:06d}.pt"
 
     def _local_state(self) -> dict:
-        return {"buffer": self.buffer.state_dict(), "local_env_steps": self.local_env_steps, "episodes": self.episodes}
+        """This rank's state: the buffer, the open episode with the env's state, the acting
+        policy's recurrent state and generator, and every RNG of the process (exact resume)."""
+        policy = self._policy
+        policy_state = policy.state_dict() if hasattr(policy, "state_dict") else self._policy_state
+        return {"buffer": self.buffer.state_dict(), "local_env_steps": self.local_env_steps, "episodes": self.episodes,
+                "collector": self.collector.state_dict(), "policy": policy_state, "rng": capture_rng()}
 
     def state_dict(self) -> dict:
         """Saved in every checkpoint. One process: the buffer is inside the checkpoint.
@@ -291,8 +325,13 @@ class ReplayDataModule(pl.LightningDataModule):
         else:
             local = state
         self.buffer.load_state_dict(local["buffer"])
-        # The environment cannot resume mid-episode: the stored open episode ends here.
-        self.buffer.end_episode()
+        cut = self.collector.load_state_dict(local["collector"]) if "collector" in local else "an older checkpoint"
+        if cut is not None:
+            # the stored open episode ends here, and the environment starts a new one
+            rank_zero_warn(f"resume is not exact: the open training episode was cut, because {cut}")
+        self._policy_state = local.get("policy")
+        if "rng" in local:
+            restore_rng(local["rng"])
         self.env_steps = int(state["env_steps"])
         # checkpoints from before this counter: the epoch after the saved one
         self.planned_epochs = int(state.get("planned_epochs", self._saved_epoch_fallback()))
