@@ -210,3 +210,61 @@ def test_collector_names_non_finite_env_values(what, message):
     with pytest.raises(ValueError, match=message):
         collector.collect(Zero(), 10)
     assert len(buffer) == 2  # nothing non-finite was stored
+
+
+# ------------------------------------------------------------ disk storage (issue 12)
+def _fill(buf, n, start=0):
+    for t in range(start, start + n):
+        buf.add({"vector": np.array([t, 0], np.float32)}, t % 2, float(t), t % 7 == 6, False)
+
+
+def _disk(tmp_path, capacity=2):
+    return ReplayBuffer(SPEC, ActionSpec("discrete", 2), capacity=capacity, seed=0, storage=tmp_path / "replay")
+
+
+def test_disk_storage_samples_what_memory_storage_samples(tmp_path):
+    mem, disk = ReplayBuffer(SPEC, ActionSpec("discrete", 2), capacity=2, seed=0), _disk(tmp_path)
+    _fill(mem, 50)
+    _fill(disk, 50)
+    assert disk.capacity >= 50 and isinstance(disk.data["obs/vector"], np.memmap)
+    a, b = mem.sample_segments(16, 4), disk.sample_segments(16, 4)
+    for key in ("actions", "rewards", "mask", "indices"):
+        assert torch.equal(a[key], b[key])
+    assert torch.equal(a["obs"]["vector"], b["obs"]["vector"])
+
+
+def test_disk_state_holds_only_the_in_place_fields_and_commits_new_steps(tmp_path):
+    buf = _disk(tmp_path)
+    _fill(buf, 30)
+    state = buf.state_dict()
+    assert state["storage"] == "disk" and set(state["data"]) == {"episode_end", "priority"}
+    assert buf.committed == 30 and buf.commit() == 0  # nothing new to write
+    _fill(buf, 5, start=30)
+    assert buf.commit() == 5 * (8 + 8 + 4 + 1 + 8)  # obs (2 x float32), action, reward, terminated, episode_start
+
+
+def test_a_resume_reads_the_committed_steps_and_overwrites_later_ones(tmp_path):
+    buf = _disk(tmp_path)
+    _fill(buf, 30)
+    state = buf.state_dict()
+    _fill(buf, 12, start=30)  # collected after the checkpoint, then killed
+    buf.commit()
+    resumed = _disk(tmp_path)
+    resumed.load_state_dict(state)
+    assert len(resumed) == 30
+    assert (resumed.data["obs/vector"][:30, 0] == np.arange(30)).all()
+    _fill(resumed, 3, start=100)
+    assert (resumed.data["obs/vector"][30:33, 0] == [100, 101, 102]).all()
+
+
+def test_missing_or_foreign_replay_files_are_named(tmp_path):
+    buf = _disk(tmp_path)
+    _fill(buf, 30)
+    state = buf.state_dict()
+    for path in (tmp_path / "replay").glob("*.bin"):
+        with open(path, "r+b") as f:
+            f.truncate(10)
+    with pytest.raises(ValueError, match=r"replay storage .* holds 1 steps, and the checkpoint needs 30"):
+        _disk(tmp_path).load_state_dict(state)
+    with pytest.raises(ValueError, match="holds steps of another layout"):
+        ReplayBuffer(ObsSpec((ModalitySpec("vector", (3,)),)), ActionSpec("discrete", 2), storage=tmp_path / "replay")

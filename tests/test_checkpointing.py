@@ -114,3 +114,42 @@ def test_a_checkpoint_of_another_model_size_is_refused_naming_the_tensors(run, t
     with pytest.raises(ValueError, match="model of another size .*checkpoint .*this model"):
         SimulusCLI(args=["validate", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "v"),
                          "--ckpt_path", str(ckpt), "--model.controller.lstm_dim", "24"])
+
+
+# ------------------------------------------------------------ incremental replay (issue 12)
+def test_checkpoints_hold_no_replay_steps_the_run_directory_does(run):
+    state = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["ReplayDataModule"]["buffer"]
+    assert state["storage"] == "disk" and set(state["data"]) == {"episode_end", "priority"}
+    assert state["size"] == 80
+    obs = run / "replay" / "rank0" / "obs.vector.bin"
+    assert obs.stat().st_size >= 80 * 4 * 4  # CartPole: 4 float32 per step
+
+
+def test_resuming_another_runs_checkpoint_copies_its_steps_and_leaves_it_alone(run, tmp_path):
+    source = run / "replay" / "rank0" / "obs.vector.bin"
+    before = source.read_bytes()
+    ckpt = run / "checkpoints" / "epoch=1-step=8.ckpt"
+    with pytest.warns(UserWarning, match="copied its 80 replay steps"):
+        cli = fit(tmp_path / "other", "--trainer.max_epochs", "3", "--model.schedule.collection_epochs", "4",
+                  "--ckpt_path", str(ckpt))
+    assert cli.datamodule.env_steps == len(cli.datamodule.buffer) == 120
+    assert source.read_bytes() == before
+    assert (tmp_path / "other" / "replay" / "rank0" / "obs.vector.bin").exists()
+
+
+def test_missing_replay_files_are_named_at_resume(tmp_path):
+    run = tmp_path / "run"
+    fit(run, "--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "4")
+    import shutil
+
+    shutil.rmtree(run / "replay")
+    with pytest.raises(ValueError, match="replay storage .* holds 0 steps, and the checkpoint needs 40"):
+        fit(run, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4", "--ckpt_path", "last")
+
+
+def test_memory_storage_keeps_the_whole_buffer_in_the_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    fit(run, "--trainer.max_epochs", "1", "--data.replay_storage", "memory")
+    state = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["ReplayDataModule"]["buffer"]
+    assert state["storage"] == "memory" and state["data"]["obs/vector"].shape == (40, 4)
+    assert not (run / "replay").exists()

@@ -53,8 +53,10 @@ def test_ddp_ranks_agree_and_share_the_budget(two_ranks):
 def test_ddp_resume_restores_each_rank_shard(two_ranks):
     root, before = two_ranks
     run = root / "ddp"
-    # per rank, the shards of the last two checkpoints (after epochs 1 and 2)
-    assert sorted(p.name for p in (run / "replay").iterdir()) == [
+    # per rank, its append-only replay steps, and the small shards of the last two checkpoints
+    # (after epochs 1 and 2: priorities, episode ends, RNGs and the env's state)
+    assert (run / "replay" / "rank0" / "obs.vector.bin").exists() and (run / "replay" / "rank1").is_dir()
+    assert sorted(p.name for p in (run / "replay").glob("*.pt")) == [
         "rank0-epoch000001.pt", "rank0-epoch000002.pt", "rank1-epoch000001.pt", "rank1-epoch000002.pt"]
     _, after = run_fit(run, "--model.schedule.collection_epochs", "4", "--trainer.max_epochs", "3", "--ckpt_path", "last")
     assert [p["buffer"] for p in after] == [60, 60] and all(p["env_steps"] == 120 for p in after)
@@ -62,7 +64,7 @@ def test_ddp_resume_restores_each_rank_shard(two_ranks):
     assert [p["first_obs"] for p in after] == [p["first_obs"] for p in before]
     assert after[0]["params"] == after[1]["params"]
     # the newest shard and the one before it are kept per rank (the last checkpoint names one of them)
-    assert sorted(p.name for p in (run / "replay").iterdir()) == [
+    assert sorted(p.name for p in (run / "replay").glob("*.pt")) == [
         "rank0-epoch000002.pt", "rank0-epoch000003.pt", "rank1-epoch000002.pt", "rank1-epoch000003.pt"]
 
 

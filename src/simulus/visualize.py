@@ -7,6 +7,8 @@ rollout works for any modality (``decode`` gives the observation back).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import lightning.pytorch as pl
 import torch
 
@@ -22,7 +24,8 @@ def load_run(config: str, checkpoint: str, *overrides: str):
     agent.build(dm.obs_spec, dm.action_spec)
     state = torch.load(checkpoint, map_location="cpu", weights_only=True)  # tensors and plain data only: a checkpoint cannot run code
     agent.load_state_dict(state["state_dict"])
-    dm.load_state_dict(state[type(dm).__qualname__])
+    # the run directory is the checkpoint's (<run>/checkpoints/<file>): its replay steps are read there
+    dm.inspect_state(state[type(dm).__qualname__], Path(checkpoint).resolve().parent.parent)
     agent.eval()
     return agent, dm
 

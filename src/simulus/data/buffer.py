@@ -14,11 +14,25 @@ followed it, and the episode each step belongs to. Three samplers:
 Priorities hold one loss per segment start; new entries get ``initial_priority``
 and :meth:`update_priorities` writes losses back to the indices a batch was
 sampled from (the batch carries them), never to "the last batch".
+
+Storage. In memory by default (and the whole buffer goes into a checkpoint). With
+``storage=DIR`` the fields that never change once written (observations, actions,
+rewards, flags, episode starts) are append-only memory-mapped files in ``DIR``
+(``<field>.bin``, raw C-order arrays, and ``layout.json``); :meth:`state_dict`
+then flushes the steps added since the last save to disk and returns only the
+committed size and the small fields that change in place (priorities, episode
+ends). A checkpoint so costs the model, the optimisers and the new steps, not the
+whole buffer, and a resume from any checkpoint reads the first ``size`` steps of
+the files: steps written after that checkpoint are overwritten as collection goes on.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import json
+import os
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,6 +40,7 @@ import torch
 from ..spec import ActionSpec, ObsSpec
 
 _DTYPES = {"image": np.uint8, "vector": np.float32, "categorical": np.int64, "grid": np.int64}
+MUTABLE = ("episode_end", "priority")  # written in place after the step (kept in memory, saved in checkpoints)
 
 
 @dataclass
@@ -39,33 +54,86 @@ class PriorityConfig:
 
 class ReplayBuffer:
     def __init__(self, obs_spec: ObsSpec, action_spec: ActionSpec, priority: PriorityConfig | None = None,
-                 capacity: int = 1024, seed: int = 0):
+                 capacity: int = 1024, seed: int = 0, storage: str | os.PathLike | None = None):
         self.obs_spec = obs_spec
         self.action_spec = action_spec
         self.priority = priority or PriorityConfig()
+        self.storage = None if storage is None else Path(storage)
         self.size = 0
+        self.committed = 0  # steps flushed to the storage files (disk storage)
         self.num_episodes = 0
         self._open_episode = False
         self.generator = torch.Generator().manual_seed(seed)
-        self._alloc(max(capacity, 1))
+        # steps the storage files held before this buffer grew them (a resume needs its size of them)
+        self._rows_found = self._open_storage() if self.storage is not None else 0
+        self._alloc(max(capacity, self._rows_found, 1))
 
     # ----------------------------------------------------------------- storage
-    def _fields(self, n: int) -> dict[str, np.ndarray]:
+    def layout(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """Every field's per-step shape and dtype."""
         act_shape = (self.action_spec.n,) if self.action_spec.kind == "continuous" else ()
         act_dtype = np.float32 if self.action_spec.kind == "continuous" else np.int64
-        out = {f"obs/{m.kind}": np.zeros((n, *m.array_shape), _DTYPES[m.kind]) for m in self.obs_spec.modalities}
-        out.update(action=np.zeros((n, *act_shape), act_dtype), reward=np.zeros(n, np.float32),
-                   terminated=np.zeros(n, bool), episode_start=np.zeros(n, np.int64),
-                   episode_end=np.full(n, -1, np.int64), priority=np.zeros(n, np.float32))
+        out = {f"obs/{m.kind}": (tuple(m.array_shape), _DTYPES[m.kind]) for m in self.obs_spec.modalities}
+        out.update(action=(act_shape, act_dtype), reward=((), np.float32), terminated=((), bool),
+                   episode_start=((), np.int64), episode_end=((), np.int64), priority=((), np.float32))
+        return {k: (shape, np.dtype(dtype)) for k, (shape, dtype) in out.items()}
+
+    def _fields(self, n: int) -> dict[str, np.ndarray]:
+        out = {k: np.zeros((n, *shape), dtype) for k, (shape, dtype) in self.layout().items()}
+        out["episode_end"][:] = -1
         return out
 
+    @staticmethod
+    def file_name(field: str) -> str:
+        """The storage file of a field (``obs/image`` -> ``obs.image.bin``)."""
+        return f"{field.replace('/', '.')}.bin"
+
+    def _file(self, field: str) -> Path:
+        return self.storage / self.file_name(field)
+
+    def _open_storage(self) -> int:
+        """Prepare the storage directory for this layout; returns the steps its files can hold."""
+        self.storage.mkdir(parents=True, exist_ok=True)
+        layout = {k: [list(shape), dtype.str] for k, (shape, dtype) in self.layout().items() if k not in MUTABLE}
+        meta = self.storage / "layout.json"
+        if meta.exists() and json.loads(meta.read_text()) != layout:
+            raise ValueError(f"replay storage {self.storage} holds steps of another layout ({meta}); it belongs to "
+                             "another environment: use another run directory")
+        if not meta.exists():
+            tmp = meta.with_suffix(".tmp")
+            tmp.write_text(json.dumps(layout, indent=1))
+            os.replace(tmp, meta)
+        rows = []
+        for k, (shape, dtype) in self.layout().items():
+            if k in MUTABLE:
+                continue
+            path = self._file(k)
+            step_bytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            rows.append(path.stat().st_size // step_bytes if path.exists() else 0)
+        return min(rows)
+
+    def _map(self, field: str, capacity: int) -> np.memmap:
+        """The field's file, grown to ``capacity`` steps (sparse: the new part costs no writes), mapped."""
+        shape, dtype = self.layout()[field]
+        path = self._file(field)
+        nbytes = capacity * int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        with open(path, "ab") as f:
+            if f.tell() < nbytes:
+                f.truncate(nbytes)
+        return np.memmap(path, dtype=dtype, mode="r+", shape=(capacity, *shape))
+
     def _alloc(self, capacity: int) -> None:
-        new = self._fields(capacity)
+        if self.storage is None:
+            new = self._fields(capacity)
+        else:
+            new = {k: self._map(k, capacity) for k in self.layout() if k not in MUTABLE}
+            new.update({k: v for k, v in self._fields(capacity).items() if k in MUTABLE})
         versions = np.full(capacity, -1, np.int64)
         tokens = None
         if hasattr(self, "data"):
             for k, v in self.data.items():
-                new[k][: self.size] = v[: self.size]
+                if not isinstance(new[k], np.memmap):  # a mapped file keeps its steps
+                    new[k][: self.size] = v[: self.size]
             versions[: self.size] = self._token_version[: self.size]
             if self._tokens is not None:
                 tokens = np.zeros((capacity, self._tokens.shape[1]), np.int16)
@@ -114,8 +182,8 @@ class ReplayBuffer:
 
     def _gather(self, idx: np.ndarray, mask: np.ndarray) -> dict[str, torch.Tensor]:
         d = self.data
-        out = {"obs": {m: torch.from_numpy(d[f"obs/{m}"][idx]) for m in self.obs_spec.kinds}}
-        out["actions"] = torch.from_numpy(d["action"][idx])
+        out = {"obs": {m: torch.from_numpy(np.asarray(d[f"obs/{m}"][idx])) for m in self.obs_spec.kinds}}
+        out["actions"] = torch.from_numpy(np.asarray(d["action"][idx]))
         out["rewards"] = torch.from_numpy(d["reward"][idx] * mask)
         out["terminated"] = torch.from_numpy(d["terminated"][idx] & mask.astype(bool))
         out["mask"] = torch.from_numpy(mask.astype(np.float32))
@@ -133,7 +201,7 @@ class ReplayBuffer:
     def sample_frames(self, n: int) -> dict[str, torch.Tensor]:
         self._require(n)
         idx = self._randint(self.size, n)
-        return {m: torch.from_numpy(self.data[f"obs/{m}"][idx]) for m in self.obs_spec.kinds}
+        return {m: torch.from_numpy(np.asarray(self.data[f"obs/{m}"][idx])) for m in self.obs_spec.kinds}
 
     def sample_starts(self, n: int, prioritized: bool | None = None) -> np.ndarray:
         """Segment starts: ``alpha * n`` from softmax(priorities) without replacement,
@@ -181,7 +249,7 @@ class ReplayBuffer:
         unique = np.unique(flat)
         stale = unique[self._token_version[unique] != version]
         if stale.size:
-            tokens = encode(torch.from_numpy(self.data["obs/image"][stale]))
+            tokens = encode(torch.from_numpy(np.asarray(self.data["obs/image"][stale])))
             if self._tokens is None or self._tokens.shape[1] != tokens.shape[1]:
                 self._tokens = np.zeros((self.capacity, tokens.shape[1]), np.int16)
                 self._token_version[:] = -1
@@ -195,21 +263,83 @@ class ReplayBuffer:
         self.data["priority"][idx] = val
 
     # ------------------------------------------------------------- checkpoints
+    def commit(self) -> int:
+        """Flush the steps added since the last commit to the storage files (msync: on
+        disk when this returns); returns the bytes of steps committed."""
+        if self.storage is None or self.committed == self.size:
+            self.committed = self.size
+            return 0
+        written = 0
+        for k, v in self.data.items():
+            if isinstance(v, np.memmap):
+                v.flush()
+                written += (self.size - self.committed) * v[0].nbytes
+        self.committed = self.size
+        return written
+
+    def copy_steps_from(self, source: str | os.PathLike, size: int) -> None:
+        """Fill this buffer's storage with the first ``size`` steps of another storage
+        directory (a resume from another run's checkpoint: that run's files stay untouched)."""
+        source = Path(source)
+        if self.storage is None:
+            raise ValueError("copy_steps_from needs a buffer with disk storage")
+        meta = source / "layout.json"
+        if not meta.exists() or json.loads(meta.read_text()) != json.loads((self.storage / "layout.json").read_text()):
+            raise ValueError(f"replay storage {source} is missing or holds steps of another layout")
+        if self.capacity < size:
+            self._alloc(size)
+        for k, (shape, dtype) in self.layout().items():
+            if k in MUTABLE:
+                continue
+            path = source / self.file_name(k)
+            step_bytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            if not path.exists() or path.stat().st_size < size * step_bytes:
+                raise ValueError(f"replay storage file {path} holds fewer than the {size} steps to copy")
+            self.data[k][:size] = np.memmap(path, dtype=dtype, mode="r", shape=(size, *shape))
+            self.data[k].flush()
+        self._rows_found = max(self._rows_found, size)
+
     def state_dict(self) -> dict:
+        """In memory: every field. On disk: the committed size and the in-place fields
+        (the steps themselves are in the storage files, flushed here)."""
+        self.commit()
+        on_disk = self.storage is not None
         return {
             "size": self.size,
             "num_episodes": self.num_episodes,
             "open_episode": self._open_episode,
             "start": getattr(self, "_start", 0),
             "generator": self.generator.get_state(),
-            "data": {k: torch.from_numpy(v[: self.size].copy()) for k, v in self.data.items()},
+            "storage": "disk" if on_disk else "memory",
+            "data": {k: torch.from_numpy(np.array(v[: self.size])) for k, v in self.data.items()
+                     if not on_disk or k in MUTABLE},
         }
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict, source: str | os.PathLike | None = None) -> None:
+        """Restore a saved buffer. A disk-storage state reads its first ``size`` steps
+        from this buffer's storage files (they must hold them); a buffer in memory reads
+        them, read-only, from the storage directory ``source`` (inspecting a run)."""
         try:
             size = int(state["size"])
-            data = state["data"]
+            data = dict(state["data"])
             expected = self._fields(0)
+            if state.get("storage", "memory") == "disk" and self.storage is None:
+                if source is None:
+                    raise ValueError("the checkpoint keeps its steps in replay storage files: pass their "
+                                     "directory (<run>/replay/rank<r>) as source")
+                for k, (shape, dtype) in self.layout().items():
+                    path = Path(source) / self.file_name(k)
+                    if k not in MUTABLE:
+                        step_bytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+                        if not path.exists() or path.stat().st_size < size * step_bytes:
+                            raise ValueError(f"replay storage file {path} holds fewer than the checkpoint's {size} "
+                                             "steps")
+                        data[k] = torch.from_numpy(np.array(np.memmap(path, dtype, "r", shape=(size, *shape))))
+            elif state.get("storage", "memory") == "disk":
+                if self._rows_found < size:
+                    raise ValueError(f"replay storage {self.storage} holds {self._rows_found} steps, and the "
+                                     f"checkpoint needs {size}: the run directory's replay/ files are incomplete")
+                expected = {k: v for k, v in expected.items() if k in MUTABLE}
             if set(data) != set(expected):
                 raise ValueError(f"fields {sorted(data)} != {sorted(expected)}")
             for k, v in data.items():
@@ -218,10 +348,12 @@ class ReplayBuffer:
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"replay buffer state does not match this environment's spaces: {e}") from e
         self.size = 0
-        self._alloc(max(size, 1))
+        self._alloc(max(size, 1, self._rows_found))
         for k, v in data.items():
             self.data[k][:size] = v.numpy()
         self.size = size
+        # steps read from a checkpoint into storage files still need their commit
+        self.committed = size if state.get("storage") == "disk" else 0
         self.num_episodes = int(state["num_episodes"])
         self._open_episode = bool(state["open_episode"])
         self._start = int(state["start"])

@@ -153,11 +153,19 @@ class ReplayDataModule(pl.LightningDataModule):
       temperature_overrides: per environment id, a collection temperature that
         replaces ``temperature`` (the paper: Freeway 0.01).
       seed: environment and sampler seed (rank ``r`` uses ``seed + r``).
+      replay_storage: ``disk`` (default): while training, the buffer's steps are
+        append-only memory-mapped files in ``<run>/replay/rank<r>/``, and each
+        checkpoint commits only the steps collected since the previous one.
+        ``memory``: the buffer lives in RAM and every checkpoint holds all of it.
     """
 
     def __init__(self, env: EnvConfig | None = None, priority: PriorityConfig | None = None, epsilon: float = 0.01,
-                 temperature: float = 1.0, temperature_overrides: dict[str, float] | None = None, seed: int = 0):
+                 temperature: float = 1.0, temperature_overrides: dict[str, float] | None = None, seed: int = 0,
+                 replay_storage: str = "disk"):
         super().__init__()
+        if replay_storage not in ("disk", "memory"):
+            raise ValueError(f"data.replay_storage must be 'disk' or 'memory', not {replay_storage!r}")
+        self.replay_storage = replay_storage
         self.env_cfg = env or EnvConfig()
         self.priority = priority or PriorityConfig()
         self.epsilon = epsilon
@@ -204,7 +212,8 @@ class ReplayDataModule(pl.LightningDataModule):
         seed = self.seed + self.rank
         self.env = self.make_env(train=True, seed=seed)
         self.obs_spec, self.action_spec = env_specs(self.env)
-        self.buffer = ReplayBuffer(self.obs_spec, self.action_spec, self.priority, capacity=4096, seed=seed)
+        self.buffer = ReplayBuffer(self.obs_spec, self.action_spec, self.priority, capacity=4096, seed=seed,
+                                   storage=self.storage_dir())
         self.collector = Collector(self.env, self.buffer, seed)
 
     def teardown(self, stage: str | None = None) -> None:
@@ -266,6 +275,16 @@ class ReplayDataModule(pl.LightningDataModule):
     def run_root(self) -> Path:
         return Path(self.trainer.default_root_dir) if self.trainer is not None else Path(".")
 
+    def _fitting(self) -> bool:
+        return self.trainer is not None and self.trainer.state.fn == "fit"
+
+    def storage_dir(self, rank: int | None = None, root: Path | None = None) -> Path | None:
+        """Where rank ``rank`` keeps its replay steps (disk storage, while fitting), else None.
+        ``test`` / ``validate`` never touch a run's replay files."""
+        if self.replay_storage != "disk" or not self._fitting():
+            return None
+        return (self.run_root() if root is None else root) / "replay" / f"rank{self.rank if rank is None else rank}"
+
     def shard_path(self, rank: int | None = None, epoch: int | None = None) -> Path:
         """Where rank ``rank`` keeps the replay-buffer shard of the checkpoint written after
         epoch ``epoch`` (0-based count of planned epochs) under multi-process training."""
@@ -306,6 +325,38 @@ class ReplayDataModule(pl.LightningDataModule):
         trainer = self.trainer
         return int(trainer.fit_loop.epoch_progress.current.completed) + 1 if trainer is not None else 0
 
+    def _saved_run_root(self) -> Path:
+        """The run directory of the checkpoint being loaded (its replay files live there)."""
+        ckpt = getattr(self.trainer, "ckpt_path", None) if self.trainer is not None else None
+        return Path(ckpt).resolve().parent.parent if ckpt else self.run_root()
+
+    def _adopt_storage(self, local: dict) -> None:
+        """Resuming another run directory's checkpoint: copy its committed replay steps into this
+        run's storage, so that this run never writes into the other run's files."""
+        if local["buffer"].get("storage") != "disk" or self.buffer.storage is None:
+            return
+        source = self.storage_dir(root=self._saved_run_root())
+        if source.resolve() == self.buffer.storage.resolve():
+            return
+        size = int(local["buffer"]["size"])
+        if not (source / "layout.json").exists():
+            raise FileNotFoundError(f"the checkpoint's replay steps should be in {source}, which does not exist; "
+                                    "resume from the run directory the checkpoint belongs to")
+        self.buffer.copy_steps_from(source, size)
+        rank_zero_warn(f"resuming a checkpoint of another run directory: copied its {size} replay steps from "
+                       f"{source} to {self.buffer.storage}")
+
+    def inspect_state(self, state: dict, run_dir: str | os.PathLike) -> None:
+        """Load a checkpoint's DataModule state outside training (notebooks, ``visualize.load_run``):
+        the buffer in memory, its steps read from ``run_dir``'s replay files, which stay untouched."""
+        self.setup()
+        run_dir = Path(run_dir)
+        local = torch.load(run_dir / state["shards"][0], weights_only=True) if "shards" in state else state
+        self.env_steps = int(state["env_steps"])
+        self.planned_epochs = int(state.get("planned_epochs", 0))
+        self.episodes = int(local["episodes"])
+        self.buffer.load_state_dict(local["buffer"], source=run_dir / "replay" / "rank0")
+
     def load_state_dict(self, state: dict) -> None:
         self.setup()
         saved_world = int(state.get("world_size", 1))
@@ -316,14 +367,21 @@ class ReplayDataModule(pl.LightningDataModule):
                 f"not {self.world_size}")
         if "shards" in state:
             saved = Path(state["shards"][self.rank])
-            # always this run's own directory (older checkpoints stored absolute paths: use the file name)
-            path = self.run_root() / (saved if not saved.is_absolute() else Path("replay") / saved.name)
+            # the checkpoint's own run directory (older checkpoints stored absolute paths: use the file name)
+            path = self._saved_run_root() / (saved if not saved.is_absolute() else Path("replay") / saved.name)
             if not path.exists():
                 raise FileNotFoundError(f"replay-buffer shard {path} of rank {self.rank} is missing; it is written next "
                                         "to the checkpoint at every save and is needed to resume")
             local = torch.load(path, weights_only=True)
         else:
             local = state
+        self.env_steps = int(state["env_steps"])
+        self.planned_epochs = int(state.get("planned_epochs", self._saved_epoch_fallback()))
+        self.local_env_steps = int(local.get("local_env_steps", self.env_steps))
+        self.episodes = int(local["episodes"])
+        if not self._fitting():  # test / validate: the agent's weights and counters, not its replay steps
+            return
+        self._adopt_storage(local)
         self.buffer.load_state_dict(local["buffer"])
         cut = self.collector.load_state_dict(local["collector"]) if "collector" in local else "an older checkpoint"
         if cut is not None:
@@ -332,8 +390,4 @@ class ReplayDataModule(pl.LightningDataModule):
         self._policy_state = local.get("policy")
         if "rng" in local:
             restore_rng(local["rng"])
-        self.env_steps = int(state["env_steps"])
-        # checkpoints from before this counter: the epoch after the saved one
-        self.planned_epochs = int(state.get("planned_epochs", self._saved_epoch_fallback()))
-        self.local_env_steps = int(local.get("local_env_steps", self.env_steps))
-        self.episodes = int(local["episodes"])
+
