@@ -34,9 +34,9 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 240) -> None:
         time.sleep(0.2)
 
 
-def _terminate(proc: subprocess.Popen, timeout: float = 60) -> tuple[int, float, str]:
+def _terminate(proc: subprocess.Popen, timeout: float = 60, sig=signal.SIGTERM) -> tuple[int, float, str]:
     t0 = time.time()
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     try:
         _, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -67,3 +67,13 @@ def test_sigterm_during_training_exits_143_with_a_checkpoint_to_resume(tmp_path)
     assert code == 143 and "resume with --ckpt_path last" in err
     state = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
     assert state["ReplayDataModule"]["env_steps"] >= 40
+
+
+def test_sigusr1_stops_like_sigterm_and_the_run_resumes(tmp_path):
+    run = tmp_path / "run"
+    proc = _start(run, "--trainer.max_epochs", "200", "--model.schedule.collection_epochs", "200")
+    _wait_for(run / "checkpoints" / "last.ckpt", proc)
+    code, took, err = _terminate(proc, sig=signal.SIGUSR1)
+    assert code == 143 and "resume with --ckpt_path last" in err and took < 30
+    saved = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["ReplayDataModule"]["env_steps"]
+    assert saved >= 40 and not list(run.glob("hpc_ckpt*"))

@@ -89,10 +89,13 @@ def verify_checkpoint(path: str | os.PathLike) -> str | None:
     try:
         with zipfile.ZipFile(path) as archive:
             bad = archive.testzip()
+            names = archive.namelist()
     except (zipfile.BadZipFile, OSError, EOFError) as err:
         return f"not a complete torch.save archive ({err})"
     if bad is not None:
         return f"corrupt: member {bad} fails its CRC check"
+    if not any(name.endswith("/data.pkl") for name in names):
+        return f"a zip archive, but not one written by torch.save (no <name>/data.pkl among {names[:3]})"
     return None
 
 

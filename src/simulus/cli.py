@@ -269,12 +269,25 @@ def expand_config_args(argv: list[str]) -> list[str]:
             i += 1
             continue
         if os.path.isfile(value):
+            merged = load_config_file(value)  # a YAML error names the file here (jsonargparse's would not)
             with open(value) as f:
                 has_base = any(line.startswith(BASE_KEY) for line in f)
             if has_base:
-                value = yaml.safe_dump(load_config_file(value), sort_keys=False)
+                value = yaml.safe_dump(merged, sort_keys=False)
         out += ["--config", value]
     return out
+
+
+def _sigusr1_stops_like_sigterm() -> None:
+    """SIGUSR1 (SLURM's and submitit's warning before a time limit) stops the run as
+    SIGTERM does: at once, with the last epoch's checkpoint intact, exit 143. Installed
+    before Lightning's own handlers, it also keeps Lightning's SLURM auto-requeue from
+    writing a mid-epoch ``hpc_ckpt``, which a run cannot resume exactly; requeueing is
+    the launcher's job (``simulus sweep`` resubmits through submitit)."""
+    import signal
+
+    if hasattr(signal, "SIGUSR1"):
+        signal.signal(signal.SIGUSR1, lambda signum, frame: os.kill(os.getpid(), signal.SIGTERM))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -284,6 +297,7 @@ def main(argv: list[str] | None = None) -> None:
         from .evaluation.report import main as report_main
 
         raise SystemExit(report_main(argv[1:]))
+    _sigusr1_stops_like_sigterm()
     try:
         SimulusCLI(args=None if from_command_line else argv)
     except SIGTERMException:

@@ -420,18 +420,29 @@ class ShiftDiscreteActions(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
 
 def check_finite(env, obs: dict, reward, episode_step: int) -> None:
-    """A NaN or infinite reward or observation value stops collection at once, naming
-    the env, the key and the step (it would otherwise crash far away, or train on it)."""
-    problems = []
+    """A NaN or infinite reward or observation value, or an observation that does not
+    have its space's keys and shapes, stops collection at once, naming the env, the
+    key and the step (it would otherwise crash far away, or train on it)."""
+    problems, shapes = [], []
     if not np.isfinite(reward):
         problems.append(f"reward {reward}")
+    space = getattr(env, "observation_space", None)
+    if isinstance(space, spaces.Dict):
+        for key, sub in space.spaces.items():
+            if key not in obs:
+                shapes.append(f"no observation {key!r} (its keys: {sorted(obs)})")
+            elif sub.shape is not None and np.shape(obs[key]) != tuple(sub.shape):
+                shapes.append(f"observation {key!r} of shape {np.shape(obs[key])}, where its space has {tuple(sub.shape)}")
     for key, value in obs.items():
         value = np.asarray(value)
         if value.dtype.kind == "f" and not np.isfinite(value).all():
             bad = np.flatnonzero(~np.isfinite(value.reshape(-1)))
             problems.append(f"observation {key!r} at flat index {bad[:5].tolist()} ({value.reshape(-1)[bad[0]]})")
+    env_id = getattr(getattr(env, "spec", None), "id", None) or type(getattr(env, "unwrapped", env)).__name__
+    if shapes:
+        raise ValueError(f"environment {env_id} returned {' and '.join(shapes)} at step {episode_step} of an episode; "
+                         "an env must return observations of its own observation_space: fix the environment")
     if problems:
-        env_id = getattr(getattr(env, "spec", None), "id", None) or type(getattr(env, "unwrapped", env)).__name__
         raise ValueError(f"environment {env_id} returned a non-finite {' and '.join(problems)} at step {episode_step} "
                          "of an episode; Simulus trains only on finite values: fix the environment, or clip / "
                          "replace those values in a gymnasium wrapper (data.env.id pointing at a wrapped env)")
