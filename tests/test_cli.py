@@ -134,3 +134,44 @@ def test_help_describes_simulus_without_predict(capsys):
     out = capsys.readouterr().out
     assert out.startswith("usage: simulus") and "Simulus: a token-based world-model agent" in out
     assert "{fit,validate,test}" in out and "predict " not in out.replace("prediction", "") and "report" in out
+
+
+def test_each_fit_gets_its_own_run_directory_and_last_resumes_the_newest(tmp_path, monkeypatch, caplog):
+    """Issue 14: runs never collide; --ckpt_path last continues the newest run and says which."""
+    import logging
+
+    monkeypatch.chdir(tmp_path)
+    base = tmp_path / "runs" / "gym" / "CartPole-v1" / "seed_0"
+    first = SimulusCLI(args=["fit", "--config", TINY, "--trainer.max_epochs", "1"])
+    second = SimulusCLI(args=["fit", "--config", TINY, "--trainer.max_epochs", "1"])
+    assert Path(first.trainer.default_root_dir).resolve() == (base / "version_0").resolve()
+    assert Path(second.trainer.default_root_dir).resolve() == (base / "version_1").resolve()
+    for run in ("version_0", "version_1"):  # each its own logs and checkpoints
+        assert len(list((base / run).glob("events.out.tfevents*"))) == 1
+        assert (base / run / "checkpoints" / "last.ckpt").resolve().parent == (base / run / "checkpoints").resolve()
+    with caplog.at_level(logging.INFO):
+        resumed = SimulusCLI(args=["fit", "--config", TINY, "--trainer.max_epochs", "2", "--ckpt_path", "last"])
+    assert Path(resumed.trainer.default_root_dir).resolve() == (base / "version_1").resolve()
+    assert resumed.datamodule.env_steps == 80
+    assert "continuing the newest run with a checkpoint" in caplog.text and "version_1" in caplog.text
+    # test of a run's checkpoint file writes into that run
+    tested = SimulusCLI(args=["test", "--config", TINY, "--ckpt_path",
+                              str(base / "version_0" / "checkpoints" / "last.ckpt")])
+    assert Path(tested.trainer.default_root_dir).resolve() == (base / "version_0").resolve()
+    assert sorted(p.name for p in base.iterdir()) == ["version_0", "version_1"]
+
+
+def test_configs_by_name_from_any_directory(tmp_path, monkeypatch, capsys):
+    from simulus.cli import main, resolve_config
+
+    monkeypatch.chdir(tmp_path)
+    assert resolve_config("atari").endswith("configs/atari.yaml")
+    assert resolve_config("suite/minigrid").endswith("suite/minigrid_empty_6x6.yaml")
+    with pytest.raises(FileNotFoundError, match="could be any of suite/cartpole, suite/cartpole_pixels"):
+        resolve_config("suite/cart")
+    with pytest.raises(SystemExit) as info:
+        main(["configs"])
+    assert info.value.code == 0 and "suite/dmc_cartpole_balance" in capsys.readouterr().out
+    cli = SimulusCLI(args=["fit", "--config", "tiny", "--trainer.max_epochs", "1",
+                           "--trainer.default_root_dir", str(tmp_path / "r")])
+    assert cli.datamodule.env_steps == 40

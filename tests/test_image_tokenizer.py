@@ -341,24 +341,22 @@ def test_missing_weights_give_actionable_error(no_weights_anywhere):
         LPIPS.from_pretrained()
     assert isinstance(info.value, PerceptualWeightsNotFoundError)
     message = str(info.value)
-    assert "scripts/fetch_perceptual_weights.py" in message
-    assert "perceptual_weight: 0" in message
+    assert "simulus fetch-weights" in message and "pip install --no-deps lpips" in message
+    assert "perceptual_weight 0" in message
     assert VGG16_FILENAME in message and LPIPS_LIN_FILENAME in message
     assert WEIGHTS_DIR_ENV in message
 
 
 def test_tokenizer_construction_fails_early_without_weights(no_weights_anywhere):
-    with pytest.raises(PerceptualWeightsNotFoundError, match="perceptual_weight: 0"):
+    with pytest.raises(PerceptualWeightsNotFoundError, match="perceptual_weight 0"):
         ImageTokenizer(ImageTokenizerConfig(perceptual_weight=1.0))
     with pytest.raises(PerceptualWeightsNotFoundError, match="does not exist"):
         ImageTokenizer(ImageTokenizerConfig(perceptual_weights_path=str(no_weights_anywhere / "nowhere")))
 
 
 def test_fetch_script_verifies_local_files(tmp_path, lpips, no_weights_anywhere, monkeypatch):
-    spec = importlib.util.spec_from_file_location("fetch_perceptual_weights", REPO_ROOT / "scripts" / "fetch_perceptual_weights.py")
-    assert spec is not None and spec.loader is not None
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    from simulus import fetch_weights as script
+
     folder = tmp_path / "fetched"
     _save_upstream_format(lpips, folder)
 

@@ -14,6 +14,7 @@ config, and ``checkpoints/last.ckpt``, which ``--ckpt_path last`` resumes.
 from __future__ import annotations
 
 import os
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -29,6 +30,7 @@ from .agent import SimulusAgent
 from .checkpointing import AtomicCheckpointIO, RunCheckpoint, resolve_last, verify_checkpoint
 from .data.datamodule import SIGTERM_EXIT, ReplayDataModule
 from .envs.registry import canonical_env_id, env_kind
+from .nn.perceptual import PerceptualWeightsNotFoundError
 
 
 class PhaseProgressBar(TQDMProgressBar):
@@ -45,7 +47,57 @@ class PhaseProgressBar(TQDMProgressBar):
 
 
 def default_run_dir(env_id: str, seed) -> str:
+    """Where the runs of an env and seed live: ``runs/<env kind>/<env id>/seed_<seed>``, one
+    ``version_<N>`` directory per ``fit``."""
     return os.path.join("runs", env_kind(env_id), canonical_env_id(env_id).replace("/", "_"), f"seed_{seed}")
+
+
+RUN_DIR_ENV = "SIMULUS_RUN_DIR"  # "<pid>:<dir>": the run directory a DDP child of process <pid> joins
+_VERSION = re.compile(r"version_(\d+)$")
+
+
+def _versions(base: Path) -> list[tuple[int, Path]]:
+    """The run directories under ``base``, oldest first (a run of the older layout, with its
+    checkpoints in ``base`` itself, counts as the oldest)."""
+    found = [(int(m.group(1)), p) for p in base.glob("version_*") if p.is_dir() and (m := _VERSION.search(p.name))]
+    if (base / "checkpoints").is_dir():
+        found.append((-1, base))
+    return sorted(found)
+
+
+def choose_run_dir(base: str | os.PathLike, subcommand: str | None, ckpt_path) -> tuple[str, str | None]:
+    """The run directory of a command that names none (``trainer.default_root_dir``), and
+    what it says about it. ``fit`` starts a new ``version_<N>`` under ``base`` (the next
+    number: two runs never share a directory); ``--ckpt_path last`` continues the newest
+    run that has a checkpoint; ``test`` / ``validate`` of a run's checkpoint file write into
+    that run. Processes that Lightning launches for DDP join their parent's directory.
+    Several processes started by torchrun or srun cannot agree on a new number: they all use
+    ``base`` (resumable with ``--ckpt_path last`` as before)."""
+    joined = os.environ.get(RUN_DIR_ENV, "")
+    pid, _, inherited = joined.partition(":")
+    if inherited and pid == str(os.getppid()):
+        return inherited, None
+    base = Path(base)
+    if subcommand in ("test", "validate") and ckpt_path is None:
+        return str(base), None  # refused right after (check_run_dir): nothing to create
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 or int(os.environ.get("SLURM_NTASKS", "1")) > 1:
+        return str(base), None
+    versions = _versions(base)
+    if ckpt_path == "last":
+        for _, run in reversed(versions):
+            if resolve_last(run) is not None:
+                return str(run), f"continuing the newest run with a checkpoint under {base}: {run}"
+    elif subcommand in ("test", "validate") and ckpt_path and Path(ckpt_path).resolve().parent.name == "checkpoints":
+        return str(Path(ckpt_path).resolve().parent.parent), None
+    number = max((n for n, _ in versions), default=-1) + 1
+    while True:  # mkdir is atomic: two runs started at once still get two directories
+        run = base / f"version_{number}"
+        try:
+            run.mkdir(parents=True)
+            break
+        except FileExistsError:
+            number += 1
+    return str(run), f"new run directory {run}"
 
 
 _UNUSED_OK = {"ddp": "ddp_find_unused_parameters_true", "ddp_spawn": "ddp_spawn_find_unused_parameters_true"}
@@ -118,8 +170,10 @@ def check_run_dir(subcommand: str | None, root, ckpt_path) -> None:
 
 DESCRIPTION = ("Simulus: a token-based world-model agent (RetNet world model with parallel observation "
                "prediction, LSTM actor-critic trained in imagination) on PyTorch Lightning. Subcommands: fit "
-               "(train; --ckpt_path last resumes), validate and test (a short / the final evaluation of "
-               "--ckpt_path FILE), and report (rliable tables and plots of finished runs: simulus report --help).")
+               "(train; --config NAME or FILE; --ckpt_path last resumes), validate and test (a short / the final "
+               "evaluation of --ckpt_path FILE), report (rliable tables and plots of finished runs), configs (the "
+               "shipped configs), sweep (games x seeds campaigns, local or SLURM) and fetch-weights (the perceptual "
+               "loss's weights); `simulus SUBCOMMAND --help` for each.")
 
 
 class SimulusCLI(LightningCLI):
@@ -181,24 +235,32 @@ class SimulusCLI(LightningCLI):
             super().parse_arguments(parser, args)
         sub = self.config.get("subcommand")
         cfg = self.config[sub] if sub else self.config
-        if sub == "fit" and cfg.get("ckpt_path") == "last":
+        if sub and cfg["trainer"].get("default_root_dir") in (None, "", "."):
+            base = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
+            root, said = choose_run_dir(base, sub, cfg.get("ckpt_path"))
+            if said:
+                rank_zero_info(said)
+            cfg["trainer"]["default_root_dir"] = root
+            os.environ[RUN_DIR_ENV] = f"{os.getpid()}:{root}"  # for the DDP processes Lightning starts
+        if sub in ("fit", "test", "validate") and cfg.get("ckpt_path") == "last":
             # the newest intact checkpoint of this run, not a link that may dangle or be stale
-            root = cfg["trainer"].get("default_root_dir")
-            if root in (None, "", "."):
-                root = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
+            root = cfg["trainer"]["default_root_dir"]
             found = resolve_last(root)  # CRC-verified already: no second full read of the file
             if found is not None:
                 rank_zero_info(f"resuming from {found}")
                 cfg["ckpt_path"] = str(found)
+            elif sub != "fit":
+                raise FileNotFoundError(f"--ckpt_path last: no checkpoint in {root}; name a checkpoint file")
         else:
             # before LightningCLI reads the checkpoint's hyperparameters
             check_checkpoint(cfg.get("ckpt_path"))
 
     def before_instantiate_classes(self) -> None:
-        """Give every run a stable directory so that ``--ckpt_path last`` finds its checkpoint."""
+        """Checks on the run directory (chosen in :meth:`parse_arguments`), the DDP strategy,
+        the progress bar and the logger."""
         cfg = self.config[self.subcommand] if self.subcommand else self.config
         trainer = cfg["trainer"]
-        if trainer.get("default_root_dir") in (None, "", "."):
+        if trainer.get("default_root_dir") in (None, "", "."):  # no subcommand (run=False): inspection only
             trainer["default_root_dir"] = default_run_dir(cfg["data"]["env"]["id"], cfg["seed_everything"])
         check_run_dir(self.subcommand, trainer["default_root_dir"], cfg.get("ckpt_path"))
         trainer["strategy"] = ddp_strategy(trainer.get("strategy"), trainer.get("devices"), trainer.get("num_nodes"))
@@ -252,6 +314,48 @@ def load_config_file(path, _seen: tuple = ()) -> dict:
     return _merge(merged, data)
 
 
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+def shipped_configs() -> dict[str, Path]:
+    """The configs that ship in the package, by name (``atari``, ``suite/cartpole``, ...)."""
+    return {str(p.relative_to(CONFIG_DIR).with_suffix("")): p for p in sorted(CONFIG_DIR.rglob("*.yaml"))}
+
+
+def resolve_config(value: str) -> str:
+    """A ``--config`` value: an existing file as it is; else the name of a shipped config
+    (``atari``, ``suite/cartpole``, ``configs/atari.yaml`` from any directory, or a unique
+    prefix such as ``suite/minigrid``); anything else (jsonargparse's inline YAML) as it is."""
+    if os.path.isfile(value) or "\n" in value or ":" in value or "{" in value:
+        return value
+    shipped = shipped_configs()
+    name = value[: -len(".yaml")] if value.endswith(".yaml") else value
+    name = name[len("configs/"):] if name.startswith("configs/") else name
+    if name in shipped:
+        return str(shipped[name])
+    matches = [n for n in shipped if n.startswith(name)]
+    if len(matches) == 1:
+        return str(shipped[matches[0]])
+    hint = f"it could be any of {', '.join(matches)}" if matches else f"shipped configs: {', '.join(shipped)}"
+    raise FileNotFoundError(f"--config {value}: no such file, and no shipped config of that name ({hint}); "
+                            "`simulus configs` lists them")
+
+
+def list_configs(argv: list[str]) -> int:
+    """``simulus configs``: every shipped config with the first line of its header comment."""
+    import argparse
+
+    argparse.ArgumentParser(prog="simulus configs", description="List the configs that ship with Simulus; use "
+                            "one with `simulus fit --config NAME`.").parse_args(argv)
+    shipped = shipped_configs()
+    width = max(map(len, shipped))
+    for name, path in shipped.items():
+        first = next((line.lstrip("# ").strip() for line in path.read_text().splitlines() if line.startswith("#")), "")
+        print(f"{name.ljust(width)}  {first}")
+    print(f"\n({len(shipped)} configs in {CONFIG_DIR}; simulus fit --config NAME)")
+    return 0
+
+
 def expand_config_args(argv: list[str]) -> list[str]:
     """Give LightningCLI the merged text of every ``--config FILE`` that has a ``_base_``
     (jsonargparse takes a YAML string where it takes a config path); others pass as they are."""
@@ -268,6 +372,7 @@ def expand_config_args(argv: list[str]) -> list[str]:
             out.append(arg)
             i += 1
             continue
+        value = resolve_config(value)
         if os.path.isfile(value):
             merged = load_config_file(value)  # a YAML error names the file here (jsonargparse's would not)
             with open(value) as f:
@@ -297,9 +402,22 @@ def main(argv: list[str] | None = None) -> None:
         from .evaluation.report import main as report_main
 
         raise SystemExit(report_main(argv[1:]))
+    if argv and argv[0] == "configs":
+        raise SystemExit(list_configs(argv[1:]))
+    if argv and argv[0] == "fetch-weights":
+        from .fetch_weights import main as fetch_main
+
+        raise SystemExit(fetch_main(argv[1:]))
+    if argv and argv[0] == "sweep":
+        from .sweep import main as sweep_main
+
+        raise SystemExit(sweep_main(argv[1:]))
     _sigusr1_stops_like_sigterm()
     try:
         SimulusCLI(args=None if from_command_line else argv)
+    except PerceptualWeightsNotFoundError as err:  # one paragraph with both ways out, no traceback
+        sys.stderr.write(f"simulus: {err}\n")
+        raise SystemExit(2) from None
     except SIGTERMException:
         # Lightning exits 0 on SIGTERM; a scheduler must tell a preemption from a finished run
         sys.stderr.write("simulus: stopped by SIGTERM; the last checkpoint is intact: resume with --ckpt_path last\n")

@@ -13,7 +13,7 @@ shipped with this package:
 
 :meth:`LPIPS.from_pretrained` finds them on disk (never on the network) and raises
 :class:`PerceptualWeightsNotFoundError` with instructions when they are absent;
-``scripts/fetch_perceptual_weights.py`` downloads them on a connected machine.
+``simulus fetch-weights`` downloads them on a connected machine.
 :meth:`LPIPS.random_init` builds an untrained instance for tests and timing.
 
 Everything here is frozen: parameters have ``requires_grad=False`` and the module
@@ -344,14 +344,8 @@ def _first_existing(folders: Iterable[Path], names: Iterable[str], searched: lis
 
 def _how_to_fix(cache_dir: Path) -> str:
     return (
-        "Fix it in one of these ways:\n"
-        "  1. On a machine with internet access run\n"
-        "         python scripts/fetch_perceptual_weights.py\n"
-        f"     which downloads both files into {cache_dir} (use --dir DIR for another folder;\n"
-        "     copy the folder to offline machines).\n"
-        f"  2. Put {VGG16_FILENAME} (from {VGG16_URL}) and\n"
-        f"     {LPIPS_LIN_FILENAME} (from {LPIPS_LIN_URL})\n"
-        f"     into {cache_dir}, or into a folder named by ${WEIGHTS_DIR_ENV} or by the tokenizer\n"
-        "     config's `perceptual_weights_path`.\n"
-        "  3. Train without the perceptual loss: set `perceptual_weight: 0` in the tokenizer config."
+        "Two ways out: run `simulus fetch-weights` on a machine with internet access (it puts both files in "
+        f"{cache_dir}; copy that folder to offline machines, or name it by ${WEIGHTS_DIR_ENV} or the tokenizer's "
+        "`perceptual_weights_path`; `pip install --no-deps lpips` also provides the LPIPS layers), or train without "
+        "the perceptual loss: --model.tokenizer.image.perceptual_weight 0."
     )

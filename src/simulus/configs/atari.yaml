@@ -2,7 +2,7 @@
 #   simulus fit --config configs/atari.yaml --data.env.id Breakout --seed_everything 0
 # 600 epochs x 200 agent steps: 100K steps (400K frames); collection stops after
 # epoch 500. The perceptual loss needs the VGG16/LPIPS weights on disk (see
-# scripts/fetch_perceptual_weights.py), or --model.tokenizer.image.perceptual_weight 0.
+# simulus fetch-weights), or --model.tokenizer.image.perceptual_weight 0.
 seed_everything: 0
 trainer:
   max_epochs: 600
