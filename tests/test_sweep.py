@@ -224,7 +224,7 @@ def test_manifest_refuses_another_config_or_other_overrides(campaign):
     (["--config", TINY, "--tasks", "CartPole-v1", "--seeds"], "--seeds is empty"),
     (["--config", TINY, "--tasks", "CartPole-v1", "--seeds", "1", "1"], "seed 1 is given twice"),
     (["--config", TINY, "--tasks", "--seeds", "0"], "--tasks is empty"),
-    (["--config", "nonesuch", "--tasks", "all", "--seeds", "0"], "no config of that name"),
+    (["--config", "nonesuch", "--tasks", "all", "--seeds", "0"], "no shipped config of that name"),
     (["--config", TINY, "--tasks", "CartPole-v1", "--seeds", "0", "--", "--seed_everything", "3"],
      "the sweep sets --seed_everything for every run itself"),
 ])

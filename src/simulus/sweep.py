@@ -252,18 +252,6 @@ class SweepConfig:
     benchmark: str
 
 
-def config_dirs() -> list[Path]:
-    """Where a config name (``atari``) is looked up: ``./configs``, then the package's
-    ``simulus/configs/``, then the repository's ``configs/``."""
-    here = Path(__file__).resolve().parent
-    dirs = [Path.cwd() / "configs", here / "configs", here.parents[1] / "configs"]
-    out: list[Path] = []
-    for d in dirs:
-        if d.is_dir() and d.resolve() not in [o.resolve() for o in out]:
-            out.append(d)
-    return out
-
-
 def config_benchmark(env_id: str) -> str:
     """The benchmark whose task list a config of ``env_id`` sweeps (``gym`` when none)."""
     from .evaluation.scores import canonical_task
@@ -286,22 +274,21 @@ def _config_hash(path: Path) -> tuple[str, dict]:
 
 
 def resolve_config(value: str) -> SweepConfig:
-    """``--config``: a benchmark config name (``atari``, ``dmc``, ``craftax``: ``configs/<name>.yaml``)
-    or a path to a YAML file.
+    """``--config``: a shipped config's name (``atari``, ``dmc``, ``craftax``, ``suite/cartpole``; see
+    ``simulus configs``) or a path to a YAML file.
 
     Raises:
         SweepError: If neither names a file, or the file is no valid config.
     """
-    path = Path(value).expanduser()
+    from .cli import resolve_config as resolve_config_path
+
+    try:  # a file, or a shipped config's name (the same lookup as simulus fit --config)
+        path = Path(resolve_config_path(str(Path(value).expanduser())))
+    except FileNotFoundError as err:
+        raise SweepError(str(err)) from None
     if not path.is_file():
-        candidates = [d / f"{value}.yaml" for d in config_dirs()] if "/" not in value and not path.suffix else []
-        found = [c for c in candidates if c.is_file()]
-        if not found:
-            names = sorted({p.stem for d in config_dirs() for p in d.glob("*.yaml")})
-            raise SweepError(f"--config {value!r}: no such file, and no config of that name in "
-                             f"{', '.join(str(d) for d in config_dirs()) or 'configs/'}; give a config name "
-                             f"({', '.join(names) or 'atari, dmc, craftax'}) or the path of a YAML file")
-        path = found[0]
+        raise SweepError(f"--config {value!r}: no such file; give a shipped config's name (simulus configs) "
+                         "or the path of a YAML file")
     path = path.resolve()
     sha, data = _config_hash(path)
     env = (data.get("data") or {}).get("env") or {}
