@@ -133,7 +133,29 @@ def test_help_describes_simulus_without_predict(capsys):
         main(["--help"])
     out = capsys.readouterr().out
     assert out.startswith("usage: simulus") and "Simulus: a token-based world-model agent" in out
-    assert "{fit,validate,test}" in out and "predict " not in out.replace("prediction", "") and "report" in out
+    assert "{fit,validate,test,report,configs,sweep,fetch-weights}" in out
+    assert "predict " not in out.replace("prediction", "")
+
+
+def test_help_answers_without_importing_torch():
+    """``simulus --help`` is the light entry point: no torch or Lightning import (issue 14: under 3 s)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from simulus.entry import main\ntry: main(['--help'])\nexcept SystemExit: pass\n"
+            "assert 'torch' not in sys.modules and 'lightning' not in sys.modules, sorted(sys.modules)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "fetch-weights" in proc.stdout
+
+
+def test_fit_help_still_lists_the_settings(capsys):
+    from simulus.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["fit", "--help"])
+    out = capsys.readouterr().out
+    assert "--model.imagination IMAGINATION" in out and "--model.imagination.help" in out
 
 
 def test_each_fit_gets_its_own_run_directory_and_last_resumes_the_newest(tmp_path, monkeypatch, caplog):

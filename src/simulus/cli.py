@@ -13,9 +13,11 @@ config, and ``checkpoints/last.ckpt``, which ``--ckpt_path last`` resumes.
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -27,23 +29,85 @@ from jsonargparse import Namespace
 from lightning.pytorch.cli import LightningCLI
 
 from .agent import SimulusAgent
-from .checkpointing import AtomicCheckpointIO, RunCheckpoint, resolve_last, verify_checkpoint
+from .checkpointing import RunCheckpoint, resolve_last, verify_checkpoint
 from .data.datamodule import SIGTERM_EXIT, ReplayDataModule
 from .envs.registry import canonical_env_id, env_kind
 from .nn.perceptual import PerceptualWeightsNotFoundError
+from .entry import DESCRIPTION, list_configs, resolve_config, shipped_configs  # noqa: F401 (public here too)
+from jsonargparse import set_parsing_settings
+
+# --help shows each config field's attribute docstring (the string literal under the field)
+set_parsing_settings(docstring_parse_attribute_docstrings=True)
 
 
 class PhaseProgressBar(TQDMProgressBar):
-    """Shows the current phase and the environment-step count."""
+    """One bar per epoch with the epoch's known number of steps (its plan: collection,
+    then each phase's updates), and in the bar the phase, the env steps toward the
+    budget with the run's ETA, and the latest training and evaluation returns."""
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        super().on_train_start(trainer, pl_module)
+        self._t0, self._epoch0 = time.monotonic(), trainer.current_epoch
+
+    def on_train_epoch_start(self, trainer, pl_module) -> None:
+        super().on_train_epoch_start(trainer, pl_module)
+        dm = getattr(trainer, "datamodule", None)
+        if dm is not None and hasattr(pl_module, "epoch_plan"):
+            plan = pl_module.epoch_plan(dm.planned_epochs)
+            self.train_progress_bar.reset(int(bool(plan.collect_steps)) + sum(steps for _, steps, _ in plan.phases))
+        if trainer.max_epochs and trainer.max_epochs > 0:
+            self.train_progress_bar.set_description(f"Epoch {trainer.current_epoch + 1}/{trainer.max_epochs}")
+
+    def eta(self, trainer) -> str | None:
+        done = trainer.current_epoch - getattr(self, "_epoch0", 0)
+        if done <= 0 or not trainer.max_epochs or trainer.max_epochs < 0:
+            return None
+        left = (time.monotonic() - self._t0) / done * (trainer.max_epochs - trainer.current_epoch)
+        return time.strftime("%H:%M:%S", time.gmtime(left)) if left < 86_400 else f"{left / 86_400:.1f} days"
 
     def get_metrics(self, trainer, pl_module):
         metrics = super().get_metrics(trainer, pl_module)
         metrics.pop("v_num", None)
-        metrics["phase"] = getattr(pl_module, "current_phase", "")
+        shown = {"phase": getattr(pl_module, "current_phase", "")}
         dm = getattr(trainer, "datamodule", None)
         if dm is not None:
-            metrics["env_steps"] = dm.env_steps
-        return metrics
+            budget = getattr(getattr(pl_module, "schedule", None), "total_env_steps", None)
+            shown["env_steps"] = f"{dm.env_steps:,}" + (f"/{budget:,}" if budget else "")
+        eta = self.eta(trainer)
+        if eta:
+            shown["ETA"] = eta
+        for key, name in (("train/episode_return", "train_return"), ("eval/mean_return", "eval_return")):
+            value = trainer.callback_metrics.get(key)
+            if value is not None:
+                shown[name] = f"{float(value):.4g}"
+        return {**shown, **{k: v for k, v in metrics.items() if "/" not in k}}
+
+
+PROJECT_WARNINGS = (
+    # fit takes no validation batches by design (the EvaluationCallback evaluates on its own schedule)
+    r".*Total length of `DataLoader` across ranks is zero",
+    # each epoch's plan is an iterable of phase tags, of no fixed length
+    r".*Your `IterableDataset` has `__len__` defined",
+    # a resumed run writes into its own checkpoint directory, by design
+    r".*Checkpoint directory .* exists and is not empty",
+    # lightning 2.6 on torch 2.13 (the pinned pair): not this project's to fix, and not the user's
+    r".*isinstance\(treespec, LeafSpec\)",
+)
+
+
+class _NoTips(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.getMessage()).startswith("💡 Tip")
+
+
+def silence_project_warnings() -> None:
+    """Warnings and tips that Simulus's own design causes say nothing to its users."""
+    for pattern in PROJECT_WARNINGS:
+        warnings.filterwarnings("ignore", message=pattern)
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, _NoTips) for f in logger.filters):
+            logger.addFilter(_NoTips())
 
 
 def default_run_dir(env_id: str, seed) -> str:
@@ -168,14 +232,6 @@ def check_run_dir(subcommand: str | None, root, ckpt_path) -> None:
                              "(--trainer.default_root_dir, or another --seed_everything); nothing was overwritten")
 
 
-DESCRIPTION = ("Simulus: a token-based world-model agent (RetNet world model with parallel observation "
-               "prediction, LSTM actor-critic trained in imagination) on PyTorch Lightning. Subcommands: fit "
-               "(train; --config NAME or FILE; --ckpt_path last resumes), validate and test (a short / the final "
-               "evaluation of --ckpt_path FILE), report (rliable tables and plots of finished runs), configs (the "
-               "shipped configs), sweep (games x seeds campaigns, local or SLURM) and fetch-weights (the perceptual "
-               "loss's weights); `simulus SUBCOMMAND --help` for each.")
-
-
 class SimulusCLI(LightningCLI):
     @staticmethod
     def subcommands() -> dict[str, set[str]]:
@@ -183,6 +239,7 @@ class SimulusCLI(LightningCLI):
         return {name: skip for name, skip in LightningCLI.subcommands().items() if name != "predict"}
 
     def __init__(self, *args, **kwargs):
+        silence_project_warnings()
         parser_kwargs = kwargs.setdefault("parser_kwargs", {})
         parser_kwargs.setdefault("description", DESCRIPTION)
         parser_kwargs.setdefault("prog", "simulus")
@@ -195,7 +252,7 @@ class SimulusCLI(LightningCLI):
         # replaces the previous one, and checkpoints/last.ckpt links to it; crash-safe
         # writes (see simulus.checkpointing).
         defaults.setdefault("callbacks", [RunCheckpoint()])
-        defaults.setdefault("plugins", [AtomicCheckpointIO()])
+        defaults.setdefault("plugins", [{"class_path": "simulus.checkpointing.AtomicCheckpointIO"}])
         defaults.setdefault("num_sanity_val_steps", 0)
         super().__init__(SimulusAgent, ReplayDataModule, *args, **kwargs)
 
@@ -226,7 +283,7 @@ class SimulusCLI(LightningCLI):
     def parse_arguments(self, parser, args) -> None:
         if args is None or isinstance(args, (list, tuple)):  # configs that extend others (``_base_``)
             given = list(sys.argv[1:] if args is None else args)
-            expanded = expand_config_args(given)
+            expanded = expand_video_args(expand_config_args(given))
             if args is not None or expanded != given:
                 args = expanded
         with warnings.catch_warnings():
@@ -270,7 +327,8 @@ class SimulusCLI(LightningCLI):
                 callbacks.append(Namespace(class_path="simulus.cli.PhaseProgressBar", init_args=Namespace()))
             trainer["callbacks"] = callbacks
         if trainer.get("logger") in (None, True):
-            trainer["logger"] = {"class_path": "lightning.pytorch.loggers.TensorBoardLogger",
+            # scalars against env steps, phase timings, hp_metric = the final score (simulus.logger)
+            trainer["logger"] = {"class_path": "simulus.logger.SimulusTensorBoardLogger",
                                  "init_args": {"save_dir": trainer["default_root_dir"], "name": "", "version": ""}}
 
 
@@ -314,48 +372,6 @@ def load_config_file(path, _seen: tuple = ()) -> dict:
     return _merge(merged, data)
 
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-
-
-def shipped_configs() -> dict[str, Path]:
-    """The configs that ship in the package, by name (``atari``, ``suite/cartpole``, ...)."""
-    return {str(p.relative_to(CONFIG_DIR).with_suffix("")): p for p in sorted(CONFIG_DIR.rglob("*.yaml"))}
-
-
-def resolve_config(value: str) -> str:
-    """A ``--config`` value: an existing file as it is; else the name of a shipped config
-    (``atari``, ``suite/cartpole``, ``configs/atari.yaml`` from any directory, or a unique
-    prefix such as ``suite/minigrid``); anything else (jsonargparse's inline YAML) as it is."""
-    if os.path.isfile(value) or "\n" in value or ":" in value or "{" in value:
-        return value
-    shipped = shipped_configs()
-    name = value[: -len(".yaml")] if value.endswith(".yaml") else value
-    name = name[len("configs/"):] if name.startswith("configs/") else name
-    if name in shipped:
-        return str(shipped[name])
-    matches = [n for n in shipped if n.startswith(name)]
-    if len(matches) == 1:
-        return str(shipped[matches[0]])
-    hint = f"it could be any of {', '.join(matches)}" if matches else f"shipped configs: {', '.join(shipped)}"
-    raise FileNotFoundError(f"--config {value}: no such file, and no shipped config of that name ({hint}); "
-                            "`simulus configs` lists them")
-
-
-def list_configs(argv: list[str]) -> int:
-    """``simulus configs``: every shipped config with the first line of its header comment."""
-    import argparse
-
-    argparse.ArgumentParser(prog="simulus configs", description="List the configs that ship with Simulus; use "
-                            "one with `simulus fit --config NAME`.").parse_args(argv)
-    shipped = shipped_configs()
-    width = max(map(len, shipped))
-    for name, path in shipped.items():
-        first = next((line.lstrip("# ").strip() for line in path.read_text().splitlines() if line.startswith("#")), "")
-        print(f"{name.ljust(width)}  {first}")
-    print(f"\n({len(shipped)} configs in {CONFIG_DIR}; simulus fit --config NAME)")
-    return 0
-
-
 def expand_config_args(argv: list[str]) -> list[str]:
     """Give LightningCLI the merged text of every ``--config FILE`` that has a ``_base_``
     (jsonargparse takes a YAML string where it takes a config path); others pass as they are."""
@@ -383,6 +399,65 @@ def expand_config_args(argv: list[str]) -> list[str]:
     return out
 
 
+VIDEO_CALLBACK = "simulus.evaluation.video.VideoCallback"
+
+
+def expand_video_args(argv: list[str]) -> list[str]:
+    """``--video DIR``: add a :class:`simulus.evaluation.video.VideoCallback` that writes its
+    episode videos to DIR (``--trainer.callbacks+=...VideoCallback --trainer.callbacks.dir=DIR``).
+    The callback goes after the last ``--config`` (a config's callback list would replace it),
+    so ``--trainer.callbacks.<arg>`` right after ``--video DIR`` sets the video callback's own
+    arguments."""
+    out, added, after_config = [], [], 0
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--video" or arg.startswith("--video="):
+            if arg == "--video":
+                if i + 1 >= len(argv) or argv[i + 1].startswith("--"):
+                    raise ValueError("--video needs a directory: --video DIR writes the episode videos there")
+                value, i = argv[i + 1], i + 2
+            else:
+                value, i = arg.split("=", 1)[1], i + 1
+            added.append(len(out))
+            out += [f"--trainer.callbacks+={VIDEO_CALLBACK}", f"--trainer.callbacks.dir={value}"]
+            continue
+        out.append(arg)
+        if arg == "--config" and i + 1 < len(argv):
+            out.append(argv[i + 1])
+            i += 1
+            after_config = len(out)
+        elif arg.startswith("--config="):
+            after_config = len(out)
+        i += 1
+    if added and added[0] < after_config:  # a --config after --video: move the callback behind it
+        moved = [a for k in added for a in out[k:k + 2]]
+        rest = [a for k, a in enumerate(out) if not any(s <= k < s + 2 for s in added)]
+        cut = after_config - 2 * sum(1 for s in added if s < after_config)
+        out = rest[:cut] + moved + rest[cut:]
+    return out
+
+
+def final_summary(path: Path) -> str | None:
+    """The final evaluation in one line: mean return with its 95% interval (normal
+    approximation of the mean) and the number of episodes, or None when there is none."""
+    import json
+    import math
+
+    if not path.is_file():
+        return None
+    result = json.loads(path.read_text())
+    returns = [float(r) for r in result.get("final_returns") or []]
+    if not returns:
+        return None
+    n = len(returns)
+    mean = sum(returns) / n
+    sd = math.sqrt(sum((r - mean) ** 2 for r in returns) / (n - 1)) if n > 1 else 0.0
+    half = 1.96 * sd / math.sqrt(n)
+    return (f"final evaluation of {result.get('env_id')} (seed {result.get('seed')}, {result.get('env_steps'):,} env "
+            f"steps): mean return {mean:.2f} +- {half:.2f} (95% CI) over {n} episodes -> {path}")
+
+
 def _sigusr1_stops_like_sigterm() -> None:
     """SIGUSR1 (SLURM's and submitit's warning before a time limit) stops the run as
     SIGTERM does: at once, with the last epoch's checkpoint intact, exit 143. Installed
@@ -398,23 +473,14 @@ def _sigusr1_stops_like_sigterm() -> None:
 def main(argv: list[str] | None = None) -> None:
     from_command_line = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] == "report":
-        from .evaluation.report import main as report_main
+    if not argv or argv[0] in ("-h", "--help", "report", "configs", "sweep", "fetch-weights"):
+        from .entry import main as entry_main
 
-        raise SystemExit(report_main(argv[1:]))
-    if argv and argv[0] == "configs":
-        raise SystemExit(list_configs(argv[1:]))
-    if argv and argv[0] == "fetch-weights":
-        from .fetch_weights import main as fetch_main
-
-        raise SystemExit(fetch_main(argv[1:]))
-    if argv and argv[0] == "sweep":
-        from .sweep import main as sweep_main
-
-        raise SystemExit(sweep_main(argv[1:]))
+        entry_main(argv)
+        return
     _sigusr1_stops_like_sigterm()
     try:
-        SimulusCLI(args=None if from_command_line else argv)
+        cli = SimulusCLI(args=None if from_command_line else argv)
     except PerceptualWeightsNotFoundError as err:  # one paragraph with both ways out, no traceback
         sys.stderr.write(f"simulus: {err}\n")
         raise SystemExit(2) from None
@@ -422,6 +488,10 @@ def main(argv: list[str] | None = None) -> None:
         # Lightning exits 0 on SIGTERM; a scheduler must tell a preemption from a finished run
         sys.stderr.write("simulus: stopped by SIGTERM; the last checkpoint is intact: resume with --ckpt_path last\n")
         raise SystemExit(SIGTERM_EXIT) from None
+    if cli.subcommand in ("fit", "test") and cli.trainer.is_global_zero:
+        summary = final_summary(Path(cli.trainer.default_root_dir) / "results.json")
+        if summary:
+            print(summary, flush=True)
 
 
 if __name__ == "__main__":
