@@ -151,13 +151,202 @@ def test_published_dmc_and_craftax_reports(tmp_path):
     craftax = build_report(benchmark="craftax", baselines=["Simulus", "PPO_RNN"], reps=100)
     assert craftax.curves["Simulus"].env_steps[-1] == 1_000_000
     assert craftax.methods["Simulus"].estimates["mean"].value > craftax.methods["PPO_RNN"].estimates["mean"].value
+    # Every Craftax score is below 0.08 of the maximum: the profile's thresholds end just past the highest.
+    highest = max(np.max(normalize_score("craftax", "Craftax-Symbolic-v1", v)) for m in ("Simulus", "PPO_RNN")
+                  for v in load_baseline("craftax", m).final.values())
+    assert highest < 0.08 and highest < craftax.taus[-1] < 1.05 * highest and craftax.taus[0] == 0
     written = write_report(craftax, tmp_path)
     assert written["sample_efficiency"].stat().st_size > 0
     import stat
 
-    for name in ("report.md", "report.json"):  # readable by others (not mkstemp's 0600), under umask 022
-        mode = stat.S_IMODE((tmp_path / name).stat().st_mode)
-        assert mode & 0o044 == 0o044 or os.umask(os.umask(0)) & 0o044, (name, oct(mode))
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in [tmp_path / "report.md", tmp_path / "report.json", *tmp_path.glob("*.png")]:
+        mode = stat.S_IMODE(path.stat().st_mode)  # what open(..., "w") gives, not mkstemp's 0600
+        assert mode == 0o666 & ~umask, (path.name, oct(mode))
+    assert len(list(tmp_path.glob("*.png"))) == 4 and not list(tmp_path.glob(".*tmp"))
+
+
+def test_dreamerv3_dmc_baseline_and_curves_are_packaged():
+    assert list_baselines("dmc") == ["dreamerv3", "Simulus"]  # the curves file is no method of its own
+    dreamer = load_baseline("dmc", "dreamerv3")
+    assert set(dreamer.final) == set(benchmark_tasks("dmc")) and all(len(v) == 5 for v in dreamer.final.values())
+    for task, curves in dreamer.curves.items():
+        assert len(curves) == 5
+        for final, curve in zip(dreamer.final[task], curves):
+            assert curve.env_steps[0] == 10_000 and curve.env_steps[-1] == 490_000 and curve.env_steps.size == 49
+            assert curve.returns[-1] == pytest.approx(final)  # the final score is the curve's last point
+    report = build_report(benchmark="dmc", baselines=["Simulus", "dreamerv3"], reps=200)
+    assert list(report.curves) == ["dreamerv3"] and report.curves["dreamerv3"].tasks == list(benchmark_tasks("dmc"))
+    assert report.curves["dreamerv3"].runs_per_task == 5 and report.curves["dreamerv3"].env_steps.size == 49
+    shipped = Path(__file__).resolve().parents[1] / "src" / "simulus" / "evaluation" / "baselines"
+    published = Path(__file__).resolve().parents[2] / "shared" / "data" / "baselines" / "dmc"
+    for name in ("dreamerv3.json", "dreamerv3_curves.json"):
+        if published.is_dir():
+            assert (shipped / "dmc" / name).read_bytes() == (published / name).read_bytes(), name
+    for path in shipped.rglob("*.json"):  # package data with normal permissions
+        assert path.stat().st_mode & 0o777 == 0o644, (path, oct(path.stat().st_mode))
+
+
+# --------------------------------------------------------------------------- probability of improvement
+
+
+def test_probability_of_improvement_matches_rliable():
+    rng = np.random.default_rng(1)
+    cases = [
+        (rng.normal(size=(5, 4)), rng.normal(size=(5, 4))),
+        (rng.normal(size=(3, 2)), rng.normal(size=(7, 2))),  # unequal run counts
+        (np.array([[1.0, 2.0], [1.0, 3.0]]), np.array([[1.0, 2.0], [0.0, 3.0], [1.0, 5.0]])),  # ties
+        (np.array([[0.5, 1.0]]), np.array([[0.5, 1.0]])),  # identical: 0.5
+    ]
+    for x, y in cases:
+        assert agg.probability_of_improvement(x, y) == pytest.approx(
+            rly_metrics.probability_of_improvement(x, y), abs=1e-12
+        )
+    with pytest.raises(ValueError, match="same tasks"):
+        agg.probability_of_improvement(np.zeros((2, 3)), np.zeros((2, 4)))
+    # The CI is rliable's: its bootstrap of pairs with rliable's own statistic gives the same interval.
+    from rliable import library as rly
+
+    x, y = cases[1]
+    with agg.seeded_numpy_rng(3):
+        _, ci = rly.get_interval_estimates(
+            {"p": [x, y]}, lambda a, b: np.array([rly_metrics.probability_of_improvement(a, b)]), reps=40
+        )
+    est = agg.improvement_estimates({("x", "y"): (x, y)}, reps=40, seed=3)[("x", "y")]
+    assert (est.low, est.high) == pytest.approx(tuple(np.ravel(ci["p"])), abs=1e-12)
+
+
+def test_probability_of_improvement_on_the_paper_scores(tmp_path):
+    report = build_report(benchmark="atari", baselines=["Simulus", "REM"], reps=2000, seed=0)
+    (imp,) = report.improvements
+    assert (imp.x, imp.y) == ("Simulus", "REM") and len(imp.tasks) == 26 and (imp.runs_x, imp.runs_y) == (5, 5)
+    # rliable's value for these scores: P(Simulus > REM) = 0.695 [0.642, 0.752] (2000 replications, seed 0).
+    est = imp.estimate
+    assert (round(est.value, 3), round(est.low, 3), round(est.high, 3)) == (0.695, 0.642, 0.752)
+    write_report(report, tmp_path, figures=False)
+    text = (tmp_path / "report.md").read_text()
+    assert "| Simulus | REM | 0.695 [0.642, 0.752] | 26 (the shared set) | 5, 5 |" in text
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert data["probability_of_improvement"][0]["ci"] == [pytest.approx(est.low), pytest.approx(est.high)]
+
+
+# --------------------------------------------------------------------------- shared task set
+
+
+def _dmc_run(root: Path, task: str, seed: int, score: float) -> Path:
+    curve = [{"epoch": e, "env_steps": e * 1000, "mean_return": score * e / 500} for e in (100, 200, 300, 400)]
+    return write_result(root / task / f"seed_{seed}", benchmark="dmc", env_id=task, seed=seed, env_steps=500_000,
+                        final_returns=[score], eval_curve=curve)
+
+
+def test_one_task_run_is_compared_on_its_task(tmp_path):
+    for seed, score in enumerate([600.0, 700.0, 650.0]):
+        _dmc_run(tmp_path / "runs", "walker-run", seed, score)
+    report = build_report([tmp_path / "runs"], benchmark="dmc", baselines=["Simulus", "dreamerv3"], reps=300)
+    assert report.shared_tasks == ["walker-run"] and report.shared_rule == "the tasks of the runs"
+    for name in ("Simulus", "dreamerv3"):
+        method = report.methods[name]
+        walker = normalize_score("dmc", "walker-run", load_baseline("dmc", name).final["walker-run"])
+        assert method.tasks == ["walker-run"] and method.runs_per_task == 5
+        assert method.estimates["mean"].value == pytest.approx(np.mean(walker))  # not the 18-task mean
+        assert method.own is not None and len(method.own.tasks) == 18
+        assert method.own.estimates["mean"].value != pytest.approx(method.estimates["mean"].value)
+    ours = report.methods["Simulus (this repo)"]
+    assert ours.own is None and ours.runs_per_task == 3
+    assert [(i.x, i.y, i.tasks) for i in report.improvements] == [
+        ("Simulus (this repo)", "Simulus", ["walker-run"]),
+        ("Simulus (this repo)", "dreamerv3", ["walker-run"]),
+    ]
+    # The profile and the curves are on walker-run too; the curves end with each run's final evaluation.
+    assert report.profiles["Simulus"].size == report.taus.size
+    assert set(report.curves) == {"Simulus (this repo)", "dreamerv3"}
+    assert report.curves["dreamerv3"].tasks == ["walker-run"]
+    assert report.curves["Simulus (this repo)"].env_steps.tolist() == [100_000, 200_000, 300_000, 400_000, 500_000]
+    assert report.curves["Simulus (this repo)"].iqm[-1] == pytest.approx(0.65)
+    text = report.to_markdown()
+    assert "**Shared task set: 1 task** (the tasks of the runs): walker-run." in text
+    assert "## Aggregates on each method's own tasks" in text and "| Simulus | published | 18/18 | 5 |" in text
+
+
+def test_method_without_a_shared_task_is_left_out(tmp_path):
+    _result(tmp_path, "Pong", 0, 5.0)
+    report = build_report([tmp_path], benchmark="atari", baselines=["Simulus-A", "REM"], reps=100)
+    assert list(report.methods) == ["Simulus (this repo)", "REM"]
+    assert any("Simulus-A: none of its tasks (Breakout) is in the shared task set (Pong); left out" in w
+               for w in report.warnings)
+
+
+def test_baselines_alone_use_the_benchmark_and_flag_partial_ones():
+    report = build_report(benchmark="atari", baselines=["Simulus", "Simulus-A"], reps=100)
+    assert report.shared_tasks == list(benchmark_tasks("atari"))
+    partial = report.methods["Simulus-A"]
+    assert partial.tasks == ["Breakout"] and len(partial.shared_missing) == 25 and partial.own is None
+    assert "| Simulus-A | published | 1/26 (partial) |" in report.to_markdown()
+
+
+# --------------------------------------------------------------------------- gym
+
+
+def test_gym_reports_no_optimality_gap(tmp_path):
+    for seed, score in enumerate([200.0, 500.0, 350.0]):
+        write_result(tmp_path / f"s{seed}", benchmark="gym", env_id="CartPole-v1", seed=seed, final_returns=[score])
+    report = build_report([tmp_path], reps=100)
+    assert report.benchmark == "gym" and report.metrics == ("iqm", "median", "mean")
+    est = report.methods["Simulus (this repo)"].estimates
+    assert math.isnan(est["optimality_gap"].value) and est["mean"].value == pytest.approx(350.0)
+    out = tmp_path / "report"
+    write_report(report, out)
+    data = json.loads((out / "report.json").read_text())
+    ours = data["methods"]["Simulus (this repo)"]
+    assert ours["optimality_gap"] is None and ours["optimality_gap_ci"] == [None, None]
+    text = (out / "report.md").read_text()
+    assert "Optimality gap" not in text.split("## Aggregates")[1].split("## Per-task")[0]
+    fig = agg.figure_interval_estimates(
+        {"a": est}, metrics=report.metrics
+    )
+    assert [ax.get_title() for ax in fig.axes] == ["IQM", "Median", "Mean"]
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def _inside(limits, values):
+    low, high = limits
+    margin = 0.01 * (high - low)
+    return all(low + margin < v < high - margin for v in values)
+
+
+def test_figures_are_sized_to_their_content():
+    one = {"Simulus": {m: agg.Estimate(0.88, 0.867, 0.89) for m in agg.METRICS}}
+    fig = agg.figure_interval_estimates(one)
+    for ax in fig.axes:
+        low, high = ax.get_xlim()
+        assert (0.89 - 0.867) / (high - low) < 0.6  # a lone interval does not fill its panel
+        assert _inside((low, high), [0.867, 0.88, 0.89])
+    # A zero-width interval on 0 (a markers-on-the-edge case) and a wide one: every end and point inside.
+    many = {
+        "a": {m: agg.Estimate(0.0, 0.0, 0.0) for m in agg.METRICS},
+        "b": {m: agg.Estimate(2.0, 1.0, 3.0) for m in agg.METRICS},
+    }
+    fig = agg.figure_interval_estimates(many)
+    for ax in fig.axes:
+        assert _inside(ax.get_xlim(), [0.0, 1.0, 2.0, 3.0])
+        low, high = ax.get_ylim()
+        assert _inside((high, low), [0, 1])  # rows (the y axis runs downwards)
+        assert len(ax.lines) == 2  # a visible marker per method, even for the zero-width interval
+    taus = np.linspace(0, 0.08, 11)
+    profile = {"a": np.linspace(1, 0, 11)}
+    fig = agg.figure_performance_profiles(taus, profile, {"a": np.stack([profile["a"], profile["a"]])})
+    (ax,) = fig.axes
+    assert _inside(ax.get_ylim(), [0.0, 1.0]) and ax.get_xlim()[1] < 0.1
+    curve = agg.CurveEstimate(np.array([1e4, 2e4, 5e5]), np.array([0.0, 0.5, 1.0]), np.array([0.0, 0.4, 0.9]),
+                              np.array([0.1, 0.6, 1.0]), runs_per_task=2, tasks=["a"])
+    (ax,) = agg.figure_sample_efficiency({"m": curve}).axes
+    assert _inside(ax.get_xlim(), [1e4, 5e5]) and _inside(ax.get_ylim(), [0.0, 1.0])
+    assert ax.lines[0].get_marker() == "o"
+    (ax,) = agg.figure_probability_of_improvement({("x", "y"): agg.Estimate(1.0, 1.0, 1.0)}).axes
+    assert _inside(ax.get_xlim(), [0.5, 1.0])
 
 
 # --------------------------------------------------------------------------- (4) inputs
@@ -217,26 +406,49 @@ def test_report_on_messy_inputs(messy_runs, tmp_path):
     assert str(bad) in text and str(foreign) in text
     assert sorted(data["inputs"]["skipped"]) == sorted([str(bad.resolve()), str(foreign.resolve())])
 
+    # The shared task set is what every run variant has: "no intrinsic" ran Breakout only.
+    assert data["shared_tasks"]["tasks"] == ["Breakout"]
+    assert "**Shared task set: 1 task** (the tasks every run variant has): Breakout." in text
+    assert "compared on the 1 shared task (Breakout)" in joined
+
     ours = data["methods"]["Simulus (this repo)"]
-    assert ours["kind"] == "runs" and not ours["complete"] and ours["n_tasks"] == 2
-    assert ours["runs_per_task"] == 2 and ours["dropped_seeds"] == {"Breakout": [2]}
+    assert ours["kind"] == "runs" and not ours["complete"] and ours["n_tasks"] == 1
+    assert ours["runs_per_task"] == 3 and ours["dropped_seeds"] == {}  # Breakout alone: all 3 seeds
+    breakout = np.array([[human_normalized_score("Breakout", v)] for v in (20.0, 30.0, 40.0)])
+    assert ours["iqm"] == pytest.approx(rly_metrics.aggregate_iqm(breakout))
     assert ours["per_task"]["Breakout"]["n_seeds"] == 3  # the table keeps every seed
     assert ours["per_task"]["Pong"]["raw_mean"] == pytest.approx(-5.5)
-    # Aggregates over the rectangular matrix: Breakout seeds 0, 1 and Pong seeds 0, 1.
+    # Over its own two tasks, the rectangular matrix: Breakout seeds 0, 1 and Pong seeds 0, 1.
+    own = ours["own_tasks"]
+    assert own["n_tasks"] == 2 and own["runs_per_task"] == 2 and own["dropped_seeds"] == {"Breakout": [2]}
     expected = np.array(
         [
             [human_normalized_score("Breakout", 20.0), human_normalized_score("Pong", -21.0)],
             [human_normalized_score("Breakout", 30.0), human_normalized_score("Pong", 10.0)],
         ]
     )
-    assert ours["iqm"] == pytest.approx(rly_metrics.aggregate_iqm(expected))
-    assert ours["mean"] == pytest.approx(rly_metrics.aggregate_mean(expected))
-    assert ours["superhuman"] == 0
-    assert data["methods"]["no intrinsic"]["n_tasks"] == 1
-    assert data["methods"]["Simulus"]["complete"]
+    assert own["iqm"] == pytest.approx(rly_metrics.aggregate_iqm(expected))
+    assert own["mean"] == pytest.approx(rly_metrics.aggregate_mean(expected))
+    assert own["superhuman"] == 0 and ours["superhuman"] == 0
+    assert data["methods"]["no intrinsic"]["n_tasks"] == 1 and data["methods"]["no intrinsic"]["own_tasks"] is None
+    published = data["methods"]["Simulus"]
+    assert published["complete"] and published["tasks"] == ["Breakout"] and published["own_tasks"]["n_tasks"] == 26
+    simulus_breakout = np.array(load_baseline("atari", "Simulus").final["Breakout"])[:, None]
+    assert published["mean"] == pytest.approx(human_normalized_score("Breakout", simulus_breakout).mean())
+    # P(X > Y): every run variant against every other method, on the tasks each pair shares.
+    pairs = {(p["x"], p["y"]): p for p in data["probability_of_improvement"]}
+    assert set(pairs) == {
+        ("Simulus (this repo)", "no intrinsic"),
+        ("Simulus (this repo)", "Simulus"),
+        ("no intrinsic", "Simulus"),
+    }
+    assert pairs[("Simulus (this repo)", "Simulus")]["tasks"] == ["Breakout", "Pong"]
+    assert pairs[("Simulus (this repo)", "Simulus")]["runs_per_task"] == [2, 5]
+    assert pairs[("Simulus (this repo)", "no intrinsic")]["probability"] == pytest.approx(1.0)  # 20, 30, 40 > 5
+    assert "| Simulus (this repo) | no intrinsic | 1.000 [1.000, 1.000] | 1 (the shared set) | 3, 1 |" in text
     assert "Simulus (this repo)" in data["curves"] and "no intrinsic" not in data["curves"]
     assert data["curves"]["Simulus (this repo)"]["env_steps"] == [40_000, 80_000, 120_000]
-    assert {"aggregates", "performance_profile", "sample_efficiency"} <= set(written)
+    assert {"aggregates", "performance_profile", "probability_of_improvement", "sample_efficiency"} <= set(written)
     assert all(p.stat().st_size > 0 for p in written.values())
 
 

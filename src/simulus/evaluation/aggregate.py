@@ -22,7 +22,16 @@ Conventions (those of Agarwal et al., 2021, and of the paper's Atari table):
   or resampled, so each task still enters with equal weight and only observed
   scores, at the price of the extra seeds (the per-task table still uses them).
 - **Missing tasks** are the caller's business: a method is aggregated over the
-  tasks it has, and the report flags the ones it lacks.
+  tasks it is given (the report gives every method the shared task set), and
+  the report flags the ones it lacks.
+- **Probability of improvement** ``P(X > Y)`` is rliable's
+  :func:`rliable.metrics.probability_of_improvement`: the Mann-Whitney
+  probability that a run of ``X`` beats a run of ``Y`` on a task (ties count
+  one half), averaged over the tasks the two share. ``X`` and ``Y`` may have
+  different run counts (each still rectangular); the CI resamples the runs of
+  each method independently within each task (rliable's
+  ``StratifiedIndependentBootstrap``, which ``get_interval_estimates`` uses for
+  a pair of score matrices).
 
 Figures are drawn on matplotlib's Agg canvas without pyplot, so nothing here
 touches the global matplotlib backend or state.
@@ -47,12 +56,21 @@ __all__ = [
     "Estimate",
     "align_curves",
     "default_taus",
+    "figure_interval_estimates",
+    "figure_performance_profiles",
+    "figure_probability_of_improvement",
+    "figure_sample_efficiency",
+    "improvement_estimates",
     "interval_estimates",
+    "method_colors",
+    "padded_limits",
     "performance_profiles",
     "plot_interval_estimates",
     "plot_performance_profiles",
+    "plot_probability_of_improvement",
     "plot_sample_efficiency",
     "point_estimates",
+    "probability_of_improvement",
     "rectangular_matrix",
     "sample_efficiency_curves",
     "seeded_numpy_rng",
@@ -225,13 +243,73 @@ def superhuman_count(task_means: Mapping[str, float], threshold: float = 1.0) ->
     return int(sum(1 for v in task_means.values() if v > threshold))
 
 
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """``P(X > Y)`` of two ``(runs x tasks)`` matrices over the same tasks.
+
+    Numerically :func:`rliable.metrics.probability_of_improvement` (the
+    Mann-Whitney U statistic of each task divided by ``runs_x * runs_y``, ties
+    counting one half, averaged over tasks; the tests check it), without a
+    scipy call per task: the bootstrap evaluates it once per replication.
+    """
+    x = np.asarray(scores_x, dtype=float)
+    y = np.asarray(scores_y, dtype=float)
+    if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1]:
+        raise ValueError(f"probability of improvement needs (runs x tasks) matrices over the same tasks, "
+                         f"got shapes {x.shape} and {y.shape}")
+    diff = x[:, None, :] - y[None, :, :]
+    per_task = (diff > 0).mean(axis=(0, 1)) + 0.5 * (diff == 0).mean(axis=(0, 1))
+    return float(per_task.mean())
+
+
+def improvement_estimates(
+    pairs: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray]],
+    reps: int = 50_000,
+    seed: int | None = 0,
+    confidence: float = 0.95,
+) -> dict[tuple[str, str], Estimate]:
+    """``P(X > Y)`` with its stratified-bootstrap CI, for each pair of methods.
+
+    Args:
+        pairs: ``(X, Y)`` -> their ``(runs x tasks)`` matrices on the tasks they
+            share (same columns in the same order; run counts may differ).
+        reps: Bootstrap replications.
+        seed: Seed of the bootstrap (see :func:`seeded_numpy_rng`); every pair
+            starts from it, so a pair's interval does not depend on the others.
+        confidence: Coverage of the intervals.
+    """
+
+    def statistic(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.array([probability_of_improvement(x, y)])
+
+    out: dict[tuple[str, str], Estimate] = {}
+    for key, (x, y) in pairs.items():
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        with seeded_numpy_rng(seed):
+            _, intervals = rly.get_interval_estimates(
+                {"pair": [x, y]}, statistic, reps=reps, confidence_interval_size=confidence
+            )
+        ci = np.asarray(intervals["pair"]).reshape(2)
+        out[key] = Estimate(float(rly_metrics.probability_of_improvement(x, y)), float(ci[0]), float(ci[1]))
+    return out
+
+
 def default_taus(matrices: Mapping[str, np.ndarray], num: int = 101) -> np.ndarray:
-    """Thresholds spanning every score of every method (at least ``[0, 1]``)."""
+    """Thresholds from 0 (or the lowest score, if negative) to just past the highest score.
+
+    Sized to the scores: a benchmark whose scores all lie below 0.08 gets a
+    profile over ``[0, 0.08...]``, not over ``[0, 1]``; the last threshold
+    lies past every score, so every profile reaches 0.
+    """
     values = [np.asarray(m, dtype=float).ravel() for m in matrices.values() if np.size(m)]
-    pooled = np.concatenate(values) if values else np.zeros(1)
+    pooled = np.concatenate(values) if values else np.zeros(0)
+    pooled = pooled[np.isfinite(pooled)]
+    if pooled.size == 0:
+        return np.linspace(0.0, 1.0, num)
     low = min(0.0, float(pooled.min()))
-    high = max(1.0, float(pooled.max()))
-    return np.linspace(low, high, num)
+    high = float(pooled.max())
+    if high <= low:  # every score is the same non-positive value
+        high = low + max(abs(low), 1.0) * 0.1
+    return np.linspace(low, high + 0.02 * (high - low), num)
 
 
 def performance_profiles(
@@ -340,6 +418,11 @@ def sample_efficiency_curves(
 
 
 # --------------------------------------------------------------------------- plots
+#
+# Every axis is sized to what it shows: its limits are the data's range plus a
+# margin, so no marker, bar end or line sits on the axis edge, and a single
+# method's interval does not fill its panel. The ``figure_*`` functions return
+# the matplotlib Figure (the tests read its axes); ``plot_*`` save it as PNG.
 
 
 def _new_figure(width: float, height: float, ncols: int = 1):
@@ -352,40 +435,125 @@ def _new_figure(width: float, height: float, ncols: int = 1):
     return fig, axes
 
 
-def _colors(names: Sequence[str]) -> dict[str, object]:
+def method_colors(names: Sequence[str]) -> dict[str, object]:
+    """A colour per method (tab10, in order): pass the same mapping to every figure of a report."""
     from matplotlib import colormaps
 
     cmap = colormaps["tab10"]
     return {name: cmap(i % 10) for i, name in enumerate(names)}
 
 
+def _colors(names: Sequence[str], colors: Mapping[str, object] | None = None) -> dict[str, object]:
+    own = method_colors(names)
+    return {name: (colors or {}).get(name, own[name]) for name in names}
+
+
 def _save(fig, path: str | os.PathLike[str]) -> Path:
+    """Write the figure as PNG atomically (temporary file, then rename), readable by all (0644 under umask 022)."""
+    import tempfile
+
+    from simulus.evaluation.results import public_file_mode
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            fig.savefig(f, dpi=120, format="png")
+        os.chmod(tmp, public_file_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return path
+
+
+def padded_limits(values: Sequence[float] | np.ndarray, margin: float = 0.06) -> tuple[float, float]:
+    """``(low, high)`` axis limits holding every finite value with ``margin`` of the span on each side.
+
+    A zero span (one value, or a zero-width interval) gets a margin relative to
+    the value's magnitude, so the value still sits inside the axis.
+    """
+    v = np.asarray(values, dtype=float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return 0.0, 1.0
+    low, high = float(v.min()), float(v.max())
+    span = high - low
+    if span <= 0:
+        span = max(abs(low), 1.0) * 0.2
+    return low - margin * span, high + margin * span
+
+
+def _label_width(names: Sequence[str]) -> float:
+    """Inches the longest y tick label takes (about 0.075 in per character at 10 pt)."""
+    return 0.3 + 0.075 * max((len(n) for n in names), default=0)
+
+
+def figure_interval_estimates(
+    estimates: Mapping[str, Mapping[str, Estimate]],
+    xlabel: str = "Normalised score",
+    metrics: Sequence[str] = METRICS,
+    colors: Mapping[str, object] | None = None,
+):
+    """One panel per metric: each method's CI as a bar and its point estimate as a black tick.
+
+    Metrics without a finite value for any method (the optimality gap of raw
+    returns) get no panel.
+    """
+    names = list(estimates)
+    metrics = [m for m in metrics if any(np.isfinite(estimates[n][m].value) for n in names)] or list(metrics[:1])
+    colors = _colors(names, colors)
+    # A lone interval would fill its panel: it gets a wider margin.
+    margin = 0.5 if len(names) == 1 else 0.15
+    fig, axes = _new_figure(_label_width(names) + 2.8 * len(metrics), 0.42 * len(names) + 1.3, ncols=len(metrics))
+    for ax, metric in zip(axes, metrics):
+        shown: list[float] = []
+        for row, name in enumerate(names):
+            est = estimates[name][metric]
+            ax.barh(row, est.high - est.low, left=est.low, height=0.6, color=colors[name], alpha=0.75)
+            ax.plot([est.value], [row], marker="|", markersize=16, markeredgewidth=2, color="black", linestyle="none")
+            shown += [est.low, est.value, est.high]
+        ax.set_xlim(*padded_limits(shown, margin))
+        ax.set_ylim(len(names) - 0.4, -0.6)  # rows top to bottom, half a row of margin
+        ax.set_yticks(range(len(names)), names if ax is axes[0] else [""] * len(names))
+        ax.set_title(METRIC_LABELS[metric])
+        ax.grid(axis="x", alpha=0.3)
+    fig.supxlabel(xlabel)
+    return fig
 
 
 def plot_interval_estimates(
     estimates: Mapping[str, Mapping[str, Estimate]],
     path: str | os.PathLike[str],
     xlabel: str = "Normalised score",
+    metrics: Sequence[str] = METRICS,
+    colors: Mapping[str, object] | None = None,
 ) -> Path:
-    """One panel per metric: each method's point estimate and CI as a bar."""
-    names = list(estimates)
-    colors = _colors(names)
-    fig, axes = _new_figure(3.2 * len(METRICS), 0.45 * len(names) + 1.4, ncols=len(METRICS))
-    for ax, metric in zip(axes, METRICS):
-        for row, name in enumerate(names):
-            est = estimates[name][metric]
-            ax.barh(row, est.high - est.low, left=est.low, height=0.6, color=colors[name], alpha=0.75)
-            ax.vlines(est.value, row - 0.3, row + 0.3, color="black", linewidth=1.5)
-        ax.set_yticks(range(len(names)), names if ax is axes[0] else [""] * len(names))
-        ax.invert_yaxis()
-        ax.set_title(METRIC_LABELS[metric])
-        ax.grid(axis="x", alpha=0.3)
-    fig.supxlabel(xlabel)
-    return _save(fig, path)
+    """Save :func:`figure_interval_estimates` as ``path``."""
+    return _save(figure_interval_estimates(estimates, xlabel, metrics, colors), path)
+
+
+def figure_performance_profiles(
+    taus: np.ndarray,
+    profiles: Mapping[str, np.ndarray],
+    cis: Mapping[str, np.ndarray],
+    xlabel: str = r"Normalised score ($\tau$)",
+    colors: Mapping[str, object] | None = None,
+):
+    """Fraction of runs with a score above tau, with pointwise CIs, over the thresholds' range."""
+    colors = _colors(list(profiles), colors)
+    fig, (ax,) = _new_figure(7, 4.5)
+    for name, profile in profiles.items():
+        ax.plot(taus, profile, label=name, color=colors[name], linewidth=2)
+        ax.fill_between(taus, cis[name][0], cis[name][1], color=colors[name], alpha=0.15)
+    ax.set_xlim(*padded_limits([taus[0], taus[-1]], 0.02))
+    ax.set_ylim(-0.03, 1.03)  # profiles start at 1 and end at 0: neither on the edge
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(r"Fraction of runs with score $> \tau$")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return fig
 
 
 def plot_performance_profiles(
@@ -394,34 +562,75 @@ def plot_performance_profiles(
     cis: Mapping[str, np.ndarray],
     path: str | os.PathLike[str],
     xlabel: str = r"Normalised score ($\tau$)",
+    colors: Mapping[str, object] | None = None,
 ) -> Path:
-    """Fraction of runs with a score above tau, with pointwise CIs."""
-    colors = _colors(list(profiles))
+    """Save :func:`figure_performance_profiles` as ``path``."""
+    return _save(figure_performance_profiles(taus, profiles, cis, xlabel, colors), path)
+
+
+def figure_sample_efficiency(
+    curves: Mapping[str, CurveEstimate],
+    ylabel: str = "IQM normalised score",
+    colors: Mapping[str, object] | None = None,
+):
+    """IQM against environment steps, with CIs, one line per method (with markers up to 50 points)."""
+    colors = _colors(list(curves), colors)
     fig, (ax,) = _new_figure(7, 4.5)
-    for name, profile in profiles.items():
-        ax.plot(taus, profile, label=name, color=colors[name], linewidth=2)
-        ax.fill_between(taus, cis[name][0], cis[name][1], color=colors[name], alpha=0.15)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(r"Fraction of runs with score $> \tau$")
-    ax.set_ylim(0, 1.02)
+    xs: list[float] = []
+    ys: list[float] = []
+    for name, curve in curves.items():
+        marker = "o" if curve.env_steps.size <= 50 else None
+        label = f"{name} ({len(curve.tasks)} task{'s' if len(curve.tasks) != 1 else ''} x {curve.runs_per_task} runs)"
+        ax.plot(curve.env_steps, curve.iqm, label=label, color=colors[name], linewidth=2, marker=marker, markersize=4)
+        ax.fill_between(curve.env_steps, curve.low, curve.high, color=colors[name], alpha=0.15)
+        xs += list(curve.env_steps)
+        ys += list(curve.low) + list(curve.high) + list(curve.iqm)
+    ax.set_xlim(*padded_limits(xs, 0.03))
+    ax.set_ylim(*padded_limits(ys, 0.06))
+    ax.set_xlabel("Environment steps")
+    ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend()
-    return _save(fig, path)
+    return fig
 
 
 def plot_sample_efficiency(
     curves: Mapping[str, CurveEstimate],
     path: str | os.PathLike[str],
     ylabel: str = "IQM normalised score",
+    colors: Mapping[str, object] | None = None,
 ) -> Path:
-    """IQM against environment steps, with CIs, one line per method."""
-    colors = _colors(list(curves))
-    fig, (ax,) = _new_figure(7, 4.5)
-    for name, curve in curves.items():
-        ax.plot(curve.env_steps, curve.iqm, label=name, color=colors[name], linewidth=2)
-        ax.fill_between(curve.env_steps, curve.low, curve.high, color=colors[name], alpha=0.15)
-    ax.set_xlabel("Environment steps")
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    return _save(fig, path)
+    """Save :func:`figure_sample_efficiency` as ``path``."""
+    return _save(figure_sample_efficiency(curves, ylabel, colors), path)
+
+
+def figure_probability_of_improvement(
+    improvements: Mapping[tuple[str, str], Estimate], colors: Mapping[str, object] | None = None
+):
+    """One row per pair ``(X, Y)``: ``P(X > Y)`` and its CI (in Y's colour), with 0.5 (no difference) marked."""
+    labels = [f"P({x} > {y})" for x, y in improvements]
+    names = list(dict.fromkeys(n for pair in improvements for n in pair))
+    colors = _colors(names, colors)
+    fig, (ax,) = _new_figure(_label_width(labels) + 4.5, 0.42 * len(labels) + 1.2)
+    shown = [0.5]
+    for row, ((_, y), est) in enumerate(improvements.items()):
+        ax.barh(row, est.high - est.low, left=est.low, height=0.6, color=colors[y], alpha=0.75)
+        ax.plot([est.value], [row], marker="|", markersize=16, markeredgewidth=2, color="black", linestyle="none")
+        shown += [est.low, est.value, est.high]
+    ax.axvline(0.5, color="gray", linestyle="--", linewidth=1)
+    low, high = padded_limits(shown, 0.15)
+    ax.set_xlim(max(low, -0.05), min(high, 1.05))
+    ax.set_ylim(len(labels) - 0.4, -0.6)
+    ax.set_yticks(range(len(labels)), labels)
+    ax.set_xlabel("Probability of improvement")
+    ax.grid(axis="x", alpha=0.3)
+    return fig
+
+
+def plot_probability_of_improvement(
+    improvements: Mapping[tuple[str, str], Estimate],
+    path: str | os.PathLike[str],
+    colors: Mapping[str, object] | None = None,
+) -> Path:
+    """Save :func:`figure_probability_of_improvement` as ``path``."""
+    return _save(figure_probability_of_improvement(improvements, colors), path)

@@ -7,11 +7,27 @@ the rliable aggregates (:mod:`.aggregate`) and writes into the output directory:
 
 - ``report.json``: every number (per method: ``iqm``, ``median``, ``mean``,
   ``optimality_gap`` and their CIs as ``<metric>_ci: [low, high]``, the number
-  of superhuman games on Atari, coverage, per-task means; performance profiles;
-  sample-efficiency curves; warnings; inputs);
+  of superhuman games on Atari, coverage, per-task means, and ``own_tasks``:
+  the same over all of the method's tasks where they differ from the shared
+  set; the shared task set; ``probability_of_improvement``; performance
+  profiles; sample-efficiency curves; warnings; inputs);
 - ``report.md``: the same as tables, with the figures and the warnings;
-- ``aggregates.png``, ``performance_profile.png`` and, when evaluation curves
-  are available, ``sample_efficiency.png``.
+- ``aggregates.png``, ``performance_profile.png``, ``probability_of_improvement.png``
+  and, when evaluation curves exist, ``sample_efficiency.png``.
+
+**The shared task set.** Methods are compared on the same tasks: the tasks
+every run variant has (with no runs: the benchmark's tasks). Every aggregate of
+the main table, the figures and the curves are computed on it, a baseline of 18
+tasks next to a run of one is cut to that one task, and the report names the
+set. A method's aggregates over all of its own tasks are listed separately. A
+method with none of the shared tasks is left out, with a warning.
+
+**Probability of improvement.** ``P(X > Y)`` (rliable) with its stratified
+bootstrap CI, for every run variant against every other method (with no runs:
+the first baseline against the others), computed on the tasks the two share.
+
+The optimality gap of the ``gym`` benchmark (raw returns, not normalised) has
+no meaning and is not reported (``null`` in ``report.json``).
 
 Bad inputs never stop the report: an unreadable, truncated or foreign JSON file,
 a result of another benchmark or of an unknown task, duplicate seeds, unequal
@@ -34,7 +50,7 @@ import os
 import sys
 import tempfile
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,6 +75,8 @@ from simulus.evaluation.scores import (
 
 __all__ = [
     "REPORT_FORMAT",
+    "Aggregate",
+    "Improvement",
     "MethodReport",
     "Report",
     "ReportError",
@@ -102,8 +120,40 @@ class TaskSummary:
 
 
 @dataclass
+class Aggregate:
+    """A method's aggregates over one set of tasks."""
+
+    tasks: list[str]
+    runs_per_task: int
+    dropped_seeds: dict[str, list[int]]
+    estimates: dict[str, agg.Estimate]
+    superhuman: int | None
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for metric, est in self.estimates.items():
+            out[metric] = est.value
+            out[f"{metric}_ci"] = [est.low, est.high]
+        out.update(
+            superhuman=self.superhuman,
+            n_tasks=len(self.tasks),
+            tasks=self.tasks,
+            runs_per_task=self.runs_per_task,
+            dropped_seeds=self.dropped_seeds,
+        )
+        return out
+
+
+@dataclass
 class MethodReport:
-    """Aggregates of one method (a run variant or a published baseline)."""
+    """Aggregates of one method (a run variant or a published baseline).
+
+    ``tasks``, ``runs_per_task``, ``dropped_seeds``, ``estimates`` and
+    ``superhuman`` are on the report's shared task set (the tasks of it that the
+    method has: ``shared_missing`` lists the others); ``own`` holds the same over
+    all of the method's tasks when those differ; ``tasks_missing`` lists the
+    benchmark's tasks the method lacks altogether.
+    """
 
     name: str
     kind: str
@@ -115,6 +165,8 @@ class MethodReport:
     superhuman: int | None
     per_task: dict[str, TaskSummary]
     sources: list[str] = field(default_factory=list)
+    shared_missing: list[str] = field(default_factory=list)
+    own: Aggregate | None = None
 
     @property
     def complete(self) -> bool:
@@ -124,17 +176,14 @@ class MethodReport:
     def to_json(self) -> dict[str, Any]:
         """The JSON entry of the method in ``report.json``."""
         out: dict[str, Any] = {"kind": self.kind}
-        for metric, est in self.estimates.items():
-            out[metric] = est.value
-            out[f"{metric}_ci"] = [est.low, est.high]
         out.update(
-            superhuman=self.superhuman,
+            Aggregate(self.tasks, self.runs_per_task, self.dropped_seeds, self.estimates, self.superhuman).to_json()
+        )
+        out.update(
             complete=self.complete,
-            n_tasks=len(self.tasks),
-            tasks=self.tasks,
             tasks_missing=self.tasks_missing,
-            runs_per_task=self.runs_per_task,
-            dropped_seeds=self.dropped_seeds,
+            shared_tasks_missing=self.shared_missing,
+            own_tasks=None if self.own is None else self.own.to_json(),
             per_task={
                 task: {"raw_mean": s.raw_mean, "normalized_mean": s.normalized_mean, "n_seeds": s.n_seeds, "seeds": s.seeds}
                 for task, s in self.per_task.items()
@@ -142,6 +191,44 @@ class MethodReport:
             sources=self.sources,
         )
         return out
+
+
+@dataclass
+class Improvement:
+    """``P(x > y)`` with its CI, on the tasks the two methods share."""
+
+    x: str
+    y: str
+    estimate: agg.Estimate
+    tasks: list[str]
+    runs_x: int
+    runs_y: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "x": self.x,
+            "y": self.y,
+            "probability": self.estimate.value,
+            "ci": [self.estimate.low, self.estimate.high],
+            "n_tasks": len(self.tasks),
+            "tasks": self.tasks,
+            "runs_per_task": [self.runs_x, self.runs_y],
+        }
+
+
+def _task_list(tasks: Sequence[str], limit: int = 30) -> str:
+    names = ", ".join(tasks[:limit])
+    return names + (f", ... ({len(tasks) - limit} more)" if len(tasks) > limit else "")
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def _cell(est: agg.Estimate) -> str:
+    if not math.isfinite(est.value):
+        return "n/a"
+    return f"{est.value:.3f} [{est.low:.3f}, {est.high:.3f}]"
 
 
 @dataclass
@@ -157,11 +244,19 @@ class Report:
     profiles: dict[str, np.ndarray] = field(default_factory=dict)
     profile_cis: dict[str, np.ndarray] = field(default_factory=dict)
     curves: dict[str, agg.CurveEstimate] = field(default_factory=dict)
+    shared_tasks: list[str] = field(default_factory=list)
+    shared_rule: str = ""
+    improvements: list[Improvement] = field(default_factory=list)
 
     @property
     def tasks(self) -> tuple[str, ...]:
         """The tasks of a complete report of this benchmark."""
         return benchmark_tasks(self.benchmark)
+
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        """The metrics the report shows: all but the optimality gap for raw returns (``gym``)."""
+        return tuple(m for m in agg.METRICS if not (self.benchmark == "gym" and m == "optimality_gap"))
 
     def to_json(self) -> dict[str, Any]:
         """The content of ``report.json``."""
@@ -171,7 +266,9 @@ class Report:
             "normalization": NORMALIZATION[self.benchmark],
             "settings": self.settings,
             "tasks": list(self.tasks),
+            "shared_tasks": {"tasks": self.shared_tasks, "n_tasks": len(self.shared_tasks), "rule": self.shared_rule},
             "methods": {name: m.to_json() for name, m in self.methods.items()},
+            "probability_of_improvement": [imp.to_json() for imp in self.improvements],
             "performance_profile": None
             if self.taus is None
             else {
@@ -203,70 +300,140 @@ class Report:
     def to_markdown(self, figures: Sequence[str] = ()) -> str:
         """The content of ``report.md`` (``figures``: PNG file names to embed)."""
         s = self.settings
+        n_shared = len(self.shared_tasks)
         lines = [
             f"# Simulus report: {BENCHMARK_TITLES[self.benchmark]}",
             "",
             f"- Normalised score: {NORMALIZATION[self.benchmark]}.",
+            f"- **Shared task set: {_plural(n_shared, 'task')}** ({self.shared_rule}): {_task_list(self.shared_tasks)}. "
+            "Every method is compared on these tasks: the aggregates table, the probability of improvement "
+            "(on the tasks each pair shares) and the figures.",
             f"- {s['confidence']:.0%} stratified bootstrap CIs ({s['reps']} replications, seed {s['seed']}); "
-            "IQM and optimality gap (gamma = 1) over all run x task scores, median and mean of per-task means.",
+            + ("IQM" if self.benchmark == "gym" else "IQM and optimality gap (gamma = 1)")
+            + " over all run x task scores, median and mean of per-task means.",
             f"- Unequal seed counts: {s['unequal_seeds']}.",
             f"- Inputs: {len(self.inputs['used'])} result file(s) used, {len(self.inputs['skipped'])} skipped.",
         ]
         if self.benchmark == "gym":
-            lines.append("- Scores are raw returns: the optimality gap (gamma = 1) is not meaningful here.")
-        lines += ["", "## Aggregates", ""]
+            lines.append("- Scores are raw returns: the optimality gap (gamma = 1) has no meaning here and is not reported.")
         show_superhuman = self.benchmark == "atari"
-        header = ["Method", "Kind", "Tasks", "Runs/task"] + [agg.METRIC_LABELS[m] for m in agg.METRICS]
-        if show_superhuman:
-            header.append("#Superhuman")
-        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        for name, m in self.methods.items():
-            coverage = f"{len(m.tasks)}/{len(self.tasks)}" if self.tasks else str(len(m.tasks))
-            if not m.complete:
-                coverage += " (partial)"
-            cells = [name, m.kind, coverage, str(m.runs_per_task)]
-            cells += [f"{m.estimates[k].value:.3f} [{m.estimates[k].low:.3f}, {m.estimates[k].high:.3f}]" for k in agg.METRICS]
-            if show_superhuman:
-                cells.append(str(m.superhuman))
-            lines.append("| " + " | ".join(cells) + " |")
-        partial = [name for name, m in self.methods.items() if not m.complete]
+        lines += ["", f"## Aggregates on the shared tasks ({_plural(n_shared, 'task')})", ""]
+        lines += self._aggregate_table(
+            {name: (m.tasks, m.runs_per_task, m.estimates, m.superhuman) for name, m in self.methods.items()},
+            total=n_shared,
+            show_superhuman=show_superhuman,
+        )
+        partial = [name for name, m in self.methods.items() if m.shared_missing]
         if partial:
-            lines += ["", f"**Partial coverage** (aggregated over the tasks present only): {', '.join(partial)}."]
+            lines += ["", f"**Partial coverage of the shared set** (aggregated over the shared tasks present only): "
+                      f"{', '.join(partial)}."]
+        lines += self._improvement_table()
+        own = {name: m.own for name, m in self.methods.items() if m.own is not None}
+        if own:
+            lines += [
+                "",
+                "## Aggregates on each method's own tasks",
+                "",
+                "Over every task the method has, where those differ from the shared set: not comparable "
+                "across methods with different tasks.",
+                "",
+            ]
+            lines += self._aggregate_table(
+                {name: (a.tasks, a.runs_per_task, a.estimates, a.superhuman) for name, a in own.items()},
+                total=len(self.tasks) or None,
+                show_superhuman=show_superhuman,
+                kinds={name: self.methods[name].kind for name in own},
+            )
         lines += self._task_table()
         if figures:
-            lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in figures]
+            lines += [
+                "",
+                "## Figures",
+                "",
+                f"On the shared tasks. The sample-efficiency curves (IQM at each evaluation point every run of a "
+                f"method has; a run's final evaluation is its last point) are drawn where curves exist.",
+                "",
+            ]
+            lines += [f"![{Path(f).stem}]({f})" for f in figures]
         lines += ["", "## Warnings", ""]
         lines += [f"- {w}" for w in self.warnings] if self.warnings else ["None."]
         return "\n".join(lines) + "\n"
+
+    def _aggregate_table(self, rows, total: int | None, show_superhuman: bool, kinds=None) -> list[str]:
+        metrics = self.metrics
+        header = ["Method", "Kind", "Tasks", "Runs/task"] + [agg.METRIC_LABELS[m] for m in metrics]
+        if show_superhuman:
+            header.append("#Superhuman")
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for name, (tasks, runs, estimates, superhuman) in rows.items():
+            coverage = f"{len(tasks)}/{total}" if total else str(len(tasks))
+            if total and len(tasks) < total:
+                coverage += " (partial)"
+            kind = (kinds or {}).get(name) or self.methods[name].kind
+            cells = [name, kind, coverage, str(runs)] + [_cell(estimates[m]) for m in metrics]
+            if show_superhuman:
+                cells.append(str(superhuman))
+            lines.append("| " + " | ".join(cells) + " |")
+        return lines
+
+    def _improvement_table(self) -> list[str]:
+        if not self.improvements:
+            return []
+        conf = self.settings["confidence"]
+        lines = [
+            "",
+            "## Probability of improvement",
+            "",
+            f"P(X > Y): the probability that a run of X scores higher than a run of Y on a task (ties count one "
+            f"half), averaged over the tasks the two share, with its {conf:.0%} CI (rliable; runs resampled "
+            "within each task, independently for X and Y). 0.5 is no difference; a CI above 0.5 means X is "
+            "better than Y on most of those tasks.",
+            "",
+            "| X | Y | P(X > Y) | Tasks | Runs/task (X, Y) |",
+            "|---|---|---|---|---|",
+        ]
+        for imp in self.improvements:
+            if imp.tasks == self.shared_tasks:
+                where = f"{len(imp.tasks)} (the shared set)"
+            else:
+                where = f"{len(imp.tasks)}: {_task_list(imp.tasks, 8)}"
+            lines.append(f"| {imp.x} | {imp.y} | {_cell(imp.estimate)} | {where} | {imp.runs_x}, {imp.runs_y} |")
+        return lines
 
     def _task_table(self) -> list[str]:
         names = list(self.methods)
         tasks = list(self.tasks) or sorted({t for m in self.methods.values() for t in m.per_task})
         extra = sorted({t for m in self.methods.values() for t in m.per_task} - set(tasks))
+        rows = [t for t in tasks + extra if any(t in m.per_task for m in self.methods.values())] or tasks + extra
         atari = self.benchmark == "atari"
-        header = ["Task"] + (["Random", "Human"] if atari else []) + names
+        mark_shared = set(self.shared_tasks) != set(rows)
+        header = ["Task"] + (["Shared"] if mark_shared else []) + (["Random", "Human"] if atari else []) + names
         lines = [
             "",
             "## Per-task mean scores",
             "",
             "Raw mean return over all seeds of each task (normalised mean in parentheses; "
-            "n = seeds when not every task has the same count).",
+            "n = seeds when not every task has the same count)"
+            + ("; Shared: the task is in the shared set." if mark_shared else "."),
             "",
             "| " + " | ".join(header) + " |",
             "|" + "---|" * len(header),
         ]
-        for task in tasks + extra:
-            cells = [task]
+        shared = set(self.shared_tasks)
+        for task in rows:
+            cells = [task] + (["yes" if task in shared else ""] if mark_shared else [])
             if atari:
                 random, human = atari_reference(task)
                 cells += [f"{random:.1f}", f"{human:.1f}"]
             for name in names:
-                summary = self.methods[name].per_task.get(task)
+                method = self.methods[name]
+                summary = method.per_task.get(task)
                 if summary is None:
                     cells.append("-")
                     continue
                 cell = f"{summary.raw_mean:.1f} ({summary.normalized_mean:.3f})"
-                if self.methods[name].dropped_seeds or summary.n_seeds != self.methods[name].runs_per_task:
+                counts = {s.n_seeds for s in method.per_task.values()}
+                if len(counts) > 1:
                     cell += f" n={summary.n_seeds}"
                 cells.append(cell)
             lines.append("| " + " | ".join(cells) + " |")
@@ -355,14 +522,21 @@ def collect_runs(
 
 
 def _curve_of(result: dict[str, Any]) -> Curve | None:
-    points = result.get("eval_curve") or []
-    if not points:
+    """The run's evaluation curve: its periodic evaluations, ending with the final one.
+
+    The final evaluation (``final_mean_return`` at ``env_steps``) is the last
+    point unless a periodic evaluation already lies at or after those steps.
+    """
+    points = sorted(result.get("eval_curve") or [], key=lambda p: p["env_steps"])
+    steps = [float(p["env_steps"]) for p in points]
+    returns = [float(p["mean_return"]) for p in points]
+    final_steps = result.get("env_steps")
+    if final_steps is not None and (not steps or steps[-1] < final_steps):
+        steps.append(float(final_steps))
+        returns.append(float(result["final_mean_return"]))
+    if not steps:
         return None
-    points = sorted(points, key=lambda p: p["env_steps"])
-    return Curve(
-        env_steps=np.array([p["env_steps"] for p in points], dtype=float),
-        returns=np.array([p["mean_return"] for p in points], dtype=float),
-    )
+    return Curve(env_steps=np.array(steps, dtype=float), returns=np.array(returns, dtype=float))
 
 
 def _check_budgets(method: MethodScores, loaded: list[tuple[Path, dict[str, Any]]], warnings: list[str]) -> None:
@@ -390,25 +564,28 @@ def _select_baselines(benchmark: str, names: Sequence[str], warnings: list[str])
 # --------------------------------------------------------------------------- report
 
 
-def _summarise(method: MethodScores, benchmark: str, expected: Sequence[str], warnings: list[str]):
+@dataclass
+class _Prepared:
+    """A method's normalised scores, task by task (benchmark order)."""
+
+    scores: MethodScores
+    normalised: dict[str, np.ndarray]
+    per_task: dict[str, TaskSummary]
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.normalised)
+
+
+def _prepare(method: MethodScores, benchmark: str, expected: Sequence[str], warnings: list[str]) -> _Prepared:
     normalised = {t: np.atleast_1d(normalize_score(benchmark, t, v)) for t, v in method.final.items() if v}
     order = [t for t in expected if t in normalised] + sorted(t for t in normalised if t not in expected)
-    columns = {t: normalised[t] for t in order}
-    tasks, matrix, dropped = agg.rectangular_matrix(columns, {t: method.seeds[t] for t in order})
     missing = [t for t in expected if t not in normalised]
     if missing:
         _warn(
             warnings,
-            f"{method.name}: {len(missing)} of {len(expected)} {benchmark} tasks missing ({', '.join(missing)}); "
-            f"its aggregates cover the {len(tasks)} task(s) present",
-        )
-    if dropped:
-        counts = ", ".join(f"{t}: {len(method.final[t])}" for t in order)
-        left_out = "; ".join(f"{t} seeds {s}" for t, s in dropped.items())
-        _warn(
-            warnings,
-            f"{method.name}: unequal seed counts ({counts}); aggregates use the {matrix.shape[0]} lowest seed(s) "
-            f"of every task, leaving out {left_out} (the per-task table uses all seeds)",
+            f"{method.name}: {len(missing)} of {len(expected)} {benchmark} tasks missing ({_task_list(missing, 8)}); "
+            f"it has {_plural(len(order), 'task')}: not a complete {BENCHMARK_TITLES[benchmark]} result",
         )
     per_task = {
         t: TaskSummary(
@@ -419,12 +596,70 @@ def _summarise(method: MethodScores, benchmark: str, expected: Sequence[str], wa
         )
         for t in order
     }
-    return tasks, matrix, dropped, missing, per_task
+    return _Prepared(method, {t: normalised[t] for t in order}, per_task)
 
 
-def _curve_data(method: MethodScores, benchmark: str, warnings: list[str]):
+def _matrix(prep: _Prepared, tasks: Sequence[str]) -> tuple[list[str], np.ndarray, dict[str, list[int]]]:
+    """The method's rectangular ``(runs x tasks)`` matrix on ``tasks`` (which it must all have)."""
+    return agg.rectangular_matrix({t: prep.normalised[t] for t in tasks}, {t: prep.scores.seeds[t] for t in tasks})
+
+
+def _warn_dropped(warnings: list[str], name: str, where: str, prep: _Prepared, tasks, matrix, dropped) -> None:
+    if not dropped:
+        return
+    counts = ", ".join(f"{t}: {len(prep.normalised[t])}" for t in tasks)
+    left_out = "; ".join(f"{t} seeds {s}" for t, s in dropped.items())
+    _warn(
+        warnings,
+        f"{name}: unequal seed counts ({counts}); {where} use the {matrix.shape[0]} lowest seed(s) "
+        f"of every task, leaving out {left_out} (the per-task table uses all seeds)",
+    )
+
+
+def _shared_task_set(
+    prepared: Mapping[str, _Prepared], expected: Sequence[str], benchmark: str, warnings: list[str]
+) -> tuple[list[str], str]:
+    """The tasks every method is compared on, and the rule that chose them.
+
+    With runs: the tasks every run variant has (if the variants share none, every
+    task of a run, with a warning). Without: the benchmark's tasks.
+    """
+    runs = [name for name, p in prepared.items() if p.scores.kind == "runs"]
+
+    def ordered(tasks: set[str]) -> list[str]:
+        return [t for t in expected if t in tasks] + sorted(tasks - set(expected))
+
+    if not runs:
+        return list(expected), f"no runs: the {BENCHMARK_TITLES[benchmark]} tasks"
+    common = set.intersection(*(set(prepared[n].tasks) for n in runs))
+    if common:
+        return ordered(common), "the tasks of the runs" if len(runs) == 1 else "the tasks every run variant has"
+    union = set().union(*(prepared[n].tasks for n in runs))
+    _warn(
+        warnings,
+        f"the run variants share no task ({'; '.join(f'{n}: {_task_list(prepared[n].tasks, 5)}' for n in runs)}): "
+        "the shared set is every task of a run, and each method is aggregated on the part of it that it has",
+    )
+    return ordered(union), "every task of a run (the run variants share none)"
+
+
+def _improvement_pairs(prepared: Mapping[str, _Prepared]) -> list[tuple[str, str]]:
+    """Every run variant against every other method (each pair of variants once); with no runs,
+    the first method against the others."""
+    names = list(prepared)
+    refs = [n for n in names if prepared[n].scores.kind == "runs"] or names[:1]
+    pairs = []
+    for i, x in enumerate(refs):
+        for y in names:
+            if y != x and not (y in refs and refs.index(y) < i):
+                pairs.append((x, y))
+    return pairs
+
+
+def _curve_data(method: MethodScores, benchmark: str, tasks: Sequence[str], warnings: list[str]):
     per_task: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-    for task, curves in method.curves.items():
+    for task in tasks:
+        curves = method.curves.get(task) or []
         runs = sorted(
             ((seed, c) for seed, c in zip(method.seeds[task], curves) if c is not None), key=lambda sc: sc[0]
         )
@@ -432,11 +667,16 @@ def _curve_data(method: MethodScores, benchmark: str, warnings: list[str]):
             per_task[task] = [(c.env_steps, np.atleast_1d(normalize_score(benchmark, task, c.returns))) for _, c in runs]
     if not per_task:
         return None
-    steps, data, tasks = agg.align_curves(per_task)
-    if steps.size == 0:
-        _warn(warnings, f"{method.name}: the evaluation curves share no env-step value; no sample-efficiency curve")
+    steps, data, curve_tasks = agg.align_curves(per_task)
+    if steps.size < 2:
+        if any(len(c[0]) > 1 for runs in per_task.values() for c in runs):
+            _warn(
+                warnings,
+                f"{method.name}: the evaluation curves share {_plural(int(steps.size), 'env-step value')}; "
+                "no sample-efficiency curve",
+            )
         return None
-    return steps, data, tasks
+    return steps, data, curve_tasks
 
 
 def build_report(
@@ -453,8 +693,8 @@ def build_report(
         run_dirs: Directories searched recursively for ``results.json`` files.
         benchmark: Benchmark to report; inferred from the runs when None.
         baselines: Published methods to include (case-insensitive; ``all``).
-        reps: Bootstrap replications of the aggregate CIs (profiles and curves
-            use at most :data:`CURVE_MAX_REPS`).
+        reps: Bootstrap replications of the aggregate and probability-of-improvement
+            CIs (profiles and curves use at most :data:`CURVE_MAX_REPS`).
         seed: Seed of every bootstrap, for reproducible intervals.
         confidence: Coverage of the intervals.
 
@@ -482,41 +722,120 @@ def build_report(
         raise ReportError(f"nothing to report for {benchmark}: no usable run results and no baseline selected")
 
     expected = benchmark_tasks(benchmark)
-    matrices: dict[str, np.ndarray] = {}
-    summaries = {}
-    curve_inputs = {}
+    prepared: dict[str, _Prepared] = {}
     for name, scores in methods.items():
         if not any(scores.final.values()):
             _warn(warnings, f"{name}: no scores; left out")
             continue
-        summaries[name] = _summarise(scores, benchmark, expected, warnings)
-        matrices[name] = summaries[name][1]
-        curve = _curve_data(scores, benchmark, warnings)
-        if curve is not None:
-            curve_inputs[name] = curve
-    if not matrices:
+        prepared[name] = _prepare(scores, benchmark, expected, warnings)
+    if not prepared:
         raise ReportError(f"nothing to report for {benchmark}: no method has any score")
 
+    shared, rule = _shared_task_set(prepared, expected, benchmark, warnings)
+    for name in list(prepared):
+        if not any(t in prepared[name].normalised for t in shared):
+            _warn(
+                warnings,
+                f"{name}: none of its tasks ({_task_list(prepared[name].tasks, 8)}) is in the shared task set "
+                f"({_task_list(shared, 8)}); left out",
+            )
+            del prepared[name]
+
+    shared_sets: dict[str, tuple[list[str], np.ndarray, dict[str, list[int]]]] = {}
+    own_sets: dict[str, tuple[list[str], np.ndarray, dict[str, list[int]]]] = {}
+    for name, prep in prepared.items():
+        on_shared = [t for t in shared if t in prep.normalised]
+        shared_sets[name] = _matrix(prep, on_shared)
+        _warn_dropped(warnings, name, "its aggregates", prep, *shared_sets[name])
+        if on_shared != prep.tasks:
+            own_sets[name] = _matrix(prep, prep.tasks)
+            _warn_dropped(warnings, name, "its aggregates over all its tasks", prep, *own_sets[name])
+    mixed = [name for name, (tasks, _, _) in shared_sets.items() if len(tasks) > 1]
+    if benchmark == "gym" and mixed:
+        _warn(
+            warnings,
+            f"gym scores are raw returns, on a different scale for every task: the aggregates of {', '.join(mixed)} "
+            "mix those scales; read the per-task table",
+        )
+    cut = [name for name in own_sets]
+    if cut:
+        _warn(
+            warnings,
+            f"compared on the {_plural(len(shared), 'shared task')} ({_task_list(shared, 8)}): "
+            + "; ".join(f"{n} has {len(prepared[n].tasks)}" for n in cut)
+            + ". Their aggregates over all their tasks are listed apart (report.json: own_tasks)",
+        )
+    for name, prep in prepared.items():
+        lacking = [t for t in shared if t not in prep.normalised]
+        if lacking:
+            _warn(
+                warnings,
+                f"{name}: lacks {len(lacking)} of the {_plural(len(shared), 'shared task')} ({_task_list(lacking, 8)}); "
+                f"its aggregates cover the {_plural(len(shared) - len(lacking), 'task')} it has",
+            )
+
+    matrices = {name: m for name, (_, m, _) in shared_sets.items()}
     estimates = agg.interval_estimates(matrices, reps=reps, seed=seed, confidence=confidence)
+    own_estimates = agg.interval_estimates(
+        {name: m for name, (_, m, _) in own_sets.items()}, reps=reps, seed=seed, confidence=confidence
+    )
+    if benchmark == "gym":  # raw returns: min(score, 1) is meaningless
+        nan = agg.Estimate(math.nan, math.nan, math.nan)
+        for table in (estimates, own_estimates):
+            for est in table.values():
+                est["optimality_gap"] = nan
+
+    pair_data: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    pair_tasks: dict[tuple[str, str], list[str]] = {}
+    for x, y in _improvement_pairs(prepared):
+        common = [t for t in prepared[x].tasks if t in prepared[y].normalised]
+        if not common:
+            _warn(warnings, f"P({x} > {y}) not computed: the two methods share no task")
+            continue
+        pair_tasks[(x, y)] = common
+        pair_data[(x, y)] = (_matrix(prepared[x], common)[1], _matrix(prepared[y], common)[1])
+    improvement_est = agg.improvement_estimates(pair_data, reps=reps, seed=seed, confidence=confidence)
+    improvements = [
+        Improvement(x, y, improvement_est[(x, y)], pair_tasks[(x, y)], pair_data[(x, y)][0].shape[0],
+                    pair_data[(x, y)][1].shape[0])
+        for x, y in pair_data
+    ]
+
     side_reps = min(reps, CURVE_MAX_REPS)
     taus, profiles, profile_cis = agg.performance_profiles(matrices, reps=side_reps, seed=seed)
+    curve_inputs = {}
+    for name, prep in prepared.items():
+        curve = _curve_data(prep.scores, benchmark, shared_sets[name][0], warnings)
+        if curve is not None:
+            curve_inputs[name] = curve
     curves = agg.sample_efficiency_curves(curve_inputs, reps=side_reps, seed=seed, confidence=confidence)
 
+    def superhuman(tasks: Sequence[str], prep: _Prepared) -> int | None:
+        if benchmark != "atari":
+            return None
+        return agg.superhuman_count({t: prep.per_task[t].normalized_mean for t in tasks})
+
     method_reports = {}
-    for name, (tasks, matrix, dropped, missing, per_task) in summaries.items():
+    for name, prep in prepared.items():
+        tasks, matrix, dropped = shared_sets[name]
+        own = None
+        if name in own_sets:
+            own_tasks, own_matrix, own_dropped = own_sets[name]
+            own = Aggregate(own_tasks, int(own_matrix.shape[0]), own_dropped, own_estimates[name],
+                            superhuman(own_tasks, prep))
         method_reports[name] = MethodReport(
             name=name,
-            kind=methods[name].kind,
+            kind=prep.scores.kind,
             tasks=tasks,
-            tasks_missing=missing,
+            tasks_missing=[t for t in expected if t not in prep.normalised],
             runs_per_task=int(matrix.shape[0]),
             dropped_seeds=dropped,
             estimates=estimates[name],
-            superhuman=agg.superhuman_count({t: s.normalized_mean for t, s in per_task.items()})
-            if benchmark == "atari"
-            else None,
-            per_task=per_task,
-            sources=sorted({f for files in methods[name].sources.values() for f in files}),
+            superhuman=superhuman(tasks, prep),
+            per_task=prep.per_task,
+            sources=sorted({f for files in prep.scores.sources.values() for f in files}),
+            shared_missing=[t for t in shared if t not in prep.normalised],
+            own=own,
         )
     settings = {
         "reps": reps,
@@ -525,7 +844,11 @@ def build_report(
         "confidence": confidence,
         "gamma": agg.GAMMA,
         "unequal_seeds": "aggregates keep the k lowest-numbered seeds of every task, k = the smallest seed count",
-        "missing_tasks": "each method is aggregated over the tasks it has; partial coverage is flagged",
+        "shared_tasks": "every method is aggregated on the shared task set: the tasks every run variant has "
+        "(without runs, the benchmark's tasks); a method's aggregates over all its tasks are listed apart",
+        "missing_tasks": "a method lacking some shared tasks is aggregated over those it has, flagged partial",
+        "probability_of_improvement": "P(X > Y) on the tasks X and Y share; every run variant against every other "
+        "method (without runs, the first baseline against the others)",
     }
     return Report(
         benchmark=benchmark,
@@ -537,6 +860,9 @@ def build_report(
         profiles=profiles,
         profile_cis=profile_cis,
         curves=curves,
+        shared_tasks=shared,
+        shared_rule=rule,
+        improvements=improvements,
     )
 
 
@@ -573,16 +899,25 @@ def write_report(report: Report, out_dir: str | os.PathLike[str], figures: bool 
     written: dict[str, Path] = {}
     if figures:
         label = SCORE_LABELS[report.benchmark]
+        where = f"{_plural(len(report.shared_tasks), 'shared task')}"
+        colors = agg.method_colors(list(report.methods))
         estimates = {name: m.estimates for name, m in report.methods.items()}
-        written["aggregates"] = agg.plot_interval_estimates(estimates, out / "aggregates.png", xlabel=label)
+        written["aggregates"] = agg.plot_interval_estimates(
+            estimates, out / "aggregates.png", xlabel=f"{label} ({where})", metrics=report.metrics, colors=colors
+        )
         if report.taus is not None and report.profiles:
             written["performance_profile"] = agg.plot_performance_profiles(
                 report.taus, report.profiles, report.profile_cis, out / "performance_profile.png",
-                xlabel=rf"{label} ($\tau$)",
+                xlabel=rf"{label} ($\tau$; {where})", colors=colors,
+            )
+        if report.improvements:
+            written["probability_of_improvement"] = agg.plot_probability_of_improvement(
+                {(imp.x, imp.y): imp.estimate for imp in report.improvements}, out / "probability_of_improvement.png",
+                colors=colors,
             )
         if report.curves:
             written["sample_efficiency"] = agg.plot_sample_efficiency(
-                report.curves, out / "sample_efficiency.png", ylabel=f"IQM {label}"
+                report.curves, out / "sample_efficiency.png", ylabel=f"IQM {label} ({where})", colors=colors
             )
     data = report.to_json()
     data["figures"] = {name: path.name for name, path in written.items()}
@@ -602,8 +937,9 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="simulus report",
         description="Aggregate run results (results.json files) and published baselines with rliable: "
-        "IQM, median, mean and optimality gap with stratified bootstrap CIs, per-task tables, "
-        "performance profiles and sample-efficiency curves.",
+        "IQM, median, mean and optimality gap with stratified bootstrap CIs, the probability of improvement "
+        "of each run variant over each baseline, per-task tables, performance profiles and sample-efficiency "
+        "curves, all on the tasks the runs share (named in the report).",
     )
     parser.add_argument("run_dirs", nargs="*", metavar="RUN_DIR", help="directories searched recursively for results.json")
     parser.add_argument("--benchmark", choices=BENCHMARKS, help="benchmark to report (default: inferred from the runs)")
@@ -642,13 +978,18 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out) if args.out else (Path(args.run_dirs[0]) / "report" if args.run_dirs else Path("report"))
     written = write_report(report, out, figures=not args.no_figures)
     print(f"{BENCHMARK_TITLES[report.benchmark]}: {len(report.methods)} method(s)")
+    print(f"shared task set ({report.shared_rule}): {_plural(len(report.shared_tasks), 'task')}: "
+          f"{_task_list(report.shared_tasks, 8)}")
     for name, m in report.methods.items():
         est = m.estimates
+        gap = f"  optimality gap {est['optimality_gap'].value:.3f}" if "optimality_gap" in report.metrics else ""
         print(
             f"  {name}: IQM {est['iqm'].value:.3f} [{est['iqm'].low:.3f}, {est['iqm'].high:.3f}]  "
-            f"median {est['median'].value:.3f}  mean {est['mean'].value:.3f}  "
-            f"optimality gap {est['optimality_gap'].value:.3f}  ({len(m.tasks)} tasks x {m.runs_per_task} runs)"
+            f"median {est['median'].value:.3f}  mean {est['mean'].value:.3f}{gap}  "
+            f"({len(m.tasks)} tasks x {m.runs_per_task} runs)"
         )
+    for imp in report.improvements:
+        print(f"  P({imp.x} > {imp.y}) = {_cell(imp.estimate)}  ({_plural(len(imp.tasks), 'task')})")
     if report.warnings:
         print(f"{len(report.warnings)} warning(s); see {written['markdown']}")
     print(f"wrote {', '.join(str(p) for p in written.values())}")

@@ -20,7 +20,10 @@ Normalised scores, per benchmark (the values every aggregate is computed on):
 Published baselines live in ``baselines/<benchmark>/<Method>.json`` (package
 data, loaded with :mod:`importlib.resources`): Atari and DMC files map a task to
 its per-seed final scores; Craftax files hold training curves, whose last point
-is the run's final score.
+is the run's final score. A ``<Method>_curves.json`` beside an Atari or DMC file
+(DreamerV3 on DMC) holds that method's evaluation curves, task -> list of
+``{"seed", "env_steps", "score"}``: the report draws them as sample-efficiency
+curves; it is not a method of its own.
 """
 
 from __future__ import annotations
@@ -82,6 +85,7 @@ NORMALIZATION = {
 
 _REFERENCE_STEMS = {"HUMAN", "RANDOM"}
 _CRAFTAX_MULTI = "craftax_baselines"
+_CURVES_SUFFIX = "_curves"
 
 
 @dataclass
@@ -229,7 +233,11 @@ def normalize_score(benchmark: str, task: str, score: float | np.ndarray | Seque
 def list_baselines(benchmark: str) -> list[str]:
     """Names of the published methods shipped for ``benchmark`` (sorted)."""
     _check_benchmark(benchmark)
-    names = [s for s in _baseline_stems(benchmark) if s not in _REFERENCE_STEMS and s != _CRAFTAX_MULTI]
+    names = [
+        s
+        for s in _baseline_stems(benchmark)
+        if s not in _REFERENCE_STEMS and s != _CRAFTAX_MULTI and not s.endswith(_CURVES_SUFFIX)
+    ]
     if benchmark == "craftax" and _CRAFTAX_MULTI in _baseline_stems(benchmark):
         names.extend(_read_baseline_file(benchmark, _CRAFTAX_MULTI))
     return sorted(names, key=str.lower)
@@ -298,4 +306,26 @@ def load_baseline(benchmark: str, name: str) -> MethodScores:
         if values:
             scores.final[task] = values
             scores.seeds[task] = list(range(len(values)))
+    curves = _published_curves(benchmark, canonical)
+    for task, seeds in scores.seeds.items():
+        by_seed = curves.get(task, {})
+        if by_seed:
+            scores.curves[task] = [by_seed.get(seed) for seed in seeds]
     return scores
+
+
+def _published_curves(benchmark: str, name: str) -> dict[str, dict[int, Curve]]:
+    """Task -> seed -> curve of ``baselines/<benchmark>/<name>_curves.json`` (empty without that file)."""
+    stem = f"{name}{_CURVES_SUFFIX}"
+    if stem not in _baseline_stems(benchmark):
+        return {}
+    out: dict[str, dict[int, Curve]] = {}
+    for task, runs in _read_baseline_file(benchmark, stem).items():
+        for i, run in enumerate(runs):
+            returns = np.asarray([math.nan if v is None else v for v in run["score"]], dtype=float)
+            steps = np.asarray(run["env_steps"], dtype=float)
+            if steps.shape != returns.shape:
+                raise ValueError(f"baselines/{benchmark}/{stem}.json: {task} run {i} has {steps.size} env steps "
+                                 f"but {returns.size} scores")
+            out.setdefault(task, {})[int(run.get("seed", i))] = Curve(env_steps=steps, returns=returns)
+    return out
