@@ -11,8 +11,10 @@ depend on them.
     python benchmarks/controller_step.py [--batch 128] [--steps 2] [--threads 2]
 
 Prints readable lines and, as the LAST line, one JSON object with
-``fp32_s_per_step``, ``bf16_s_per_step``, ``peak_rss_gb`` and the share of the
-step spent tokenizing and imagining.
+``fp32_s_per_step``, ``bf16_s_per_step``, ``peak_rss_gb``, the share of the
+step spent tokenizing and imagining, and the fraction of the machine the step
+uses (``_measure.py``): ``flops_per_step``, ``matmul_peak_*_gflops``, ``mfu_fp32`` /
+``mfu_bf16``, ``aten_ops_per_step``, ``sync_ops_per_step``, ``peak_live_tensor_gb``.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import time
 from contextlib import contextmanager
 
 import torch
+from _measure import instrument, machine_fraction, peaks
 
 from simulus.modules.controller import ControllerModule, ImaginationConfig
 from simulus.nn import imagination
@@ -98,6 +101,8 @@ def main() -> None:
     print(f"controller {n_params:,} parameters; batch {args.batch} x {L} frames, horizon {args.horizon}, "
           f"{torch.get_num_threads()} threads")
     results = {}
+    peak = peaks()
+    print(f"matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
     for name, bf16 in (("fp32", False), ("bf16", True)):
         one(bf16)  # warm-up
         parts.clear()
@@ -108,7 +113,13 @@ def main() -> None:
         print(f"{name}: {results[name]:.2f} s/step (tokenize {share.get('tokenize', 0):.0%}, "
               f"world-model imagination {share.get('imagine_wm', 0):.0%})")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    print(json.dumps({"benchmark": "controller_step", "cached_tokens": args.cached_tokens, "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
+    counts = instrument(lambda: one(False))
+    fraction = machine_fraction(counts, results["fp32"], results["bf16"], peak)
+    print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {fraction['mfu_fp32']:.1%} fp32, "
+          f"{fraction['mfu_bf16']:.1%} bf16; {counts['aten_ops_per_step']:,} aten ops, "
+          f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
+          f"{counts['peak_live_tensor_gb']:.2f} GB")
+    print(json.dumps({**fraction, "benchmark": "controller_step", "cached_tokens": args.cached_tokens, "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
                       "threads": torch.get_num_threads(), "fp32_s_per_step": round(results["fp32"], 3),
                       "bf16_s_per_step": round(results["bf16"], 3), "fp32_share": results["fp32_share"],
                       "bf16_share": results["bf16_share"], "peak_rss_gb": round(rss, 3)}))

@@ -14,7 +14,11 @@ Prints one human-readable line per variant and, as the last line, a JSON object
 with ``fp32_s_per_step``, ``bf16_s_per_step``, ``fp32_perceptual_s_per_step``,
 ``bf16_perceptual_s_per_step`` (seconds, mean over the timed steps after one
 warm-up step), the matching ``*_min_s_per_step`` (fastest step: less sensitive
-to other processes on a shared machine), ``peak_rss_gb`` and the settings used.
+to other processes on a shared machine), ``peak_rss_gb`` and the settings used,
+plus the fraction of the machine the step without LPIPS uses (``_measure.py``):
+``flops_per_step``, ``matmul_peak_fp32_gflops`` / ``matmul_peak_bf16_gflops``,
+``mfu_fp32`` / ``mfu_bf16``, ``aten_ops_per_step``, ``sync_ops_per_step`` and
+``peak_live_tensor_gb``.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import sys
 import time
 
 import torch
+from _measure import instrument, machine_fraction, peaks
 
 from simulus.nn.perceptual import LPIPS
 from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig
@@ -40,9 +45,10 @@ def _peak_rss_gb() -> float:
 
 
 def time_variant(
-    batch: int, steps: int, perceptual: bool, bf16: bool, fused: bool = True, seed: int = 0
+    batch: int, steps: int, perceptual: bool, bf16: bool, fused: bool = True, seed: int = 0, counted: dict | None = None
 ) -> tuple[float, list[float], float]:
-    """Seconds per step (mean over ``steps`` after one warm-up), per-step times, last loss."""
+    """Seconds per step (mean over ``steps`` after one warm-up), per-step times, last loss;
+    ``counted`` (a dict) receives the instrumented counts of one more step."""
     torch.manual_seed(seed)
     cfg = ImageTokenizerConfig(perceptual_weight=1.0 if perceptual else 0.0, fused_upsample=fused)
     model = ImageTokenizer(cfg, perceptual=LPIPS.random_init(seed) if perceptual else None)
@@ -62,6 +68,8 @@ def time_variant(
         return float(out.loss.detach())
 
     step()  # warm-up: allocator, oneDNN primitive caches, optimizer state
+    if counted is not None:
+        counted.update(instrument(step))
     times = []
     loss = float("nan")
     for _ in range(steps):
@@ -92,15 +100,23 @@ def main(argv: list[str] | None = None) -> None:
         f"{'literal' if args.unfused else 'fused'} upsample conv"
     )
     result: dict[str, object] = {}
+    peak = peaks()
+    print(f"  matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
+    counted: dict = {}
     variants = [("fp32", False, False), ("bf16", False, True)]
     if not args.skip_perceptual:
         variants += [("fp32_perceptual", True, False), ("bf16_perceptual", True, True)]
     for name, perceptual, bf16 in variants:
-        mean, times, loss = time_variant(args.batch, args.steps, perceptual, bf16, fused=not args.unfused)
+        mean, times, loss = time_variant(args.batch, args.steps, perceptual, bf16, fused=not args.unfused,
+                                         counted=counted if name == "fp32" else None)
         result[f"{name}_s_per_step"] = round(mean, 4)
         result[f"{name}_min_s_per_step"] = round(min(times), 4)
         shown = ", ".join(f"{t:.2f}" for t in times)
         print(f"  {name:16s} {mean:7.3f} s/step  (steps: {shown}; loss {loss:.4f})", flush=True)
+    result.update(machine_fraction(counted, float(result["fp32_s_per_step"]), float(result["bf16_s_per_step"]), peak))
+    print(f"  {counted['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {result['mfu_fp32']:.1%} fp32, "
+          f"{result['mfu_bf16']:.1%} bf16; {counted['aten_ops_per_step']:,} aten ops, "
+          f"{counted['sync_ops_per_step']} host syncs; live tensors peak {counted['peak_live_tensor_gb']:.2f} GB")
     result.update(
         peak_rss_gb=round(_peak_rss_gb(), 3),
         batch=args.batch,

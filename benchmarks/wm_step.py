@@ -5,7 +5,12 @@
     python benchmarks/wm_step.py --benchmark craftax   # batch 8, 20 blocks of 148 tokens, 5 layers
 
 Prints readable lines, then as the LAST line one JSON object with
-``fp32_s_per_step``, ``bf16_s_per_step`` and ``peak_rss_gb``.
+``fp32_s_per_step``, ``bf16_s_per_step``, ``peak_rss_gb`` and the fraction of the
+machine the step uses (see ``_measure.py``): ``flops_per_step``,
+``matmul_peak_fp32_gflops`` / ``matmul_peak_bf16_gflops`` (measured in this process
+right before the step), ``mfu_fp32`` / ``mfu_bf16``, ``aten_ops_per_step``,
+``sync_ops_per_step``, ``peak_live_tensor_gb`` (tensors the step creates) and
+``resident_state_gb`` (parameters, gradients, AdamW state).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import resource
 import time
 
 import torch
+from _measure import instrument, machine_fraction, peaks, state_bytes
 
 from simulus.nn.retnet import RetNetConfig
 from simulus.nn.world_model import TokenLayout, WorldModel, WorldModelConfig
@@ -46,15 +52,19 @@ def make_batch(layout: TokenLayout, batch: int, blocks: int, d: int):
     return obs, acts, torch.randn(batch, blocks), torch.zeros(batch, blocks), torch.ones(batch, blocks), codebook
 
 
+def one_step(model, opt, batch, bf16: bool) -> None:
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = model(*batch)
+    opt.zero_grad(set_to_none=True)
+    out.loss.backward()
+    opt.step()
+
+
 def time_steps(model, opt, batch, steps: int, bf16: bool) -> float:
     times = []
     for i in range(steps + 1):
         t0 = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = model(*batch)
-        opt.zero_grad(set_to_none=True)
-        out.loss.backward()
-        opt.step()
+        one_step(model, opt, batch, bf16)
         if i:  # the first step warms up
             times.append(time.perf_counter() - t0)
     return sum(times) / len(times)
@@ -84,12 +94,21 @@ def main() -> None:
     print(f"{args.benchmark}: {n_params:,} parameters, batch {batch} x {blocks} blocks x {tokens} tokens, "
           f"{torch.get_num_threads()} threads, chunk {args.chunk_blocks} blocks, "
           f"activation checkpointing {'on' if args.checkpointing else 'off'}")
+    peak = peaks()
+    print(f"matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
     fp32 = time_steps(model, opt, data, args.steps, bf16=False)
     print(f"fp32: {fp32:.2f} s/step")
     bf16 = time_steps(model, opt, data, args.steps, bf16=True)
     print(f"bf16 autocast: {bf16:.2f} s/step")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    print(json.dumps({"benchmark": args.benchmark, "parameters": n_params, "batch": batch, "blocks": blocks,
+    counts = instrument(lambda: one_step(model, opt, data, bf16=False))
+    fraction = machine_fraction(counts, fp32, bf16, peak)
+    fraction["resident_state_gb"] = round(state_bytes(model, optimizers=(opt,)) / 2**30, 3)
+    print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {fraction['mfu_fp32']:.1%} fp32, "
+          f"{fraction['mfu_bf16']:.1%} bf16; {counts['aten_ops_per_step']:,} aten ops, "
+          f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
+          f"{counts['peak_live_tensor_gb']:.2f} GB + {fraction['resident_state_gb']:.2f} GB state, peak RSS {rss:.2f} GB")
+    print(json.dumps({**fraction, "benchmark": args.benchmark, "parameters": n_params, "batch": batch, "blocks": blocks,
                       "tokens_per_block": tokens, "threads": torch.get_num_threads(), "chunk_blocks": args.chunk_blocks,
                       "activation_checkpointing": args.checkpointing, "fp32_s_per_step": round(fp32, 3), "bf16_s_per_step": round(bf16, 3), "peak_rss_gb": round(rss, 3)}))
 

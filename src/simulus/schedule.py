@@ -13,21 +13,32 @@ from dataclasses import dataclass, field
 
 @dataclass
 class PhaseConfig:
-    steps: int = 0  # updates per epoch (0: the phase never runs)
+    """When and how much one training phase runs in an epoch (SPEC 1)."""
+
+    steps: int = 0
+    """Updates per epoch (0: the phase never runs); Atari: tokenizer 200, world model 200, controller 80."""
     batch_size: int = 1
-    start_after: int = 0  # the phase runs from epoch start_after + 1 (1-based epochs)
+    """Samples per update (frames for the tokenizer, segments otherwise); Atari: 128, 32, 128."""
+    start_after: int = 0
+    """The phase runs from epoch start_after + 1 on (1-based epochs); Atari: 5, 25, 50."""
 
 
 @dataclass
 class Schedule:
+    """The epoch loop (SPEC 1): collect real steps, then tokenizer, world-model and controller updates."""
+
     env_steps_per_epoch: int = 200
-    # Collection runs in epochs 1..collection_epochs; later epochs train on a frozen buffer.
+    """Real environment steps collected per epoch (all ranks together); Atari 200, DMC 500, Craftax 100."""
     collection_epochs: int = 500
+    """Collection runs in epochs 1..collection_epochs; later epochs train on a frozen buffer (Atari: 500 of 600)."""
     tokenizer: PhaseConfig = field(default_factory=lambda: PhaseConfig(200, 128, 5))
+    """Tokenizer phase, on single frames sampled uniformly (Atari: 200 steps, batch 128, after epoch 5)."""
     world_model: PhaseConfig = field(default_factory=lambda: PhaseConfig(200, 32, 25))
+    """World-model phase, on prioritized segments (Atari: 200 steps, batch 32, after epoch 25)."""
     controller: PhaseConfig = field(default_factory=lambda: PhaseConfig(80, 128, 50))
-    # DMC: the first N controller epochs train the critic only.
+    """Controller phase, in imagination (Atari: 80 steps, batch 128, after epoch 50)."""
     critic_warmup_epochs: int = 0
+    """The first N controller epochs train the critic only (DMC 5, otherwise 0)."""
 
     PHASES = ("tokenizer", "world_model", "controller")
 

@@ -1508,9 +1508,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     print(f"{BENCHMARK_TITLES[benchmark]}: {len(report.methods)} method(s)")
     for name, m in report.methods.items():
         est = m.estimates
+        gap = est.get("optimality_gap")
+        shown_gap = "" if gap is None or gap.value != gap.value else f"  optimality gap {gap.value:.3f}"  # none for raw returns
         print(f"  {name}: IQM {est['iqm'].value:.3f} [{est['iqm'].low:.3f}, {est['iqm'].high:.3f}]  "
-              f"median {est['median'].value:.3f}  mean {est['mean'].value:.3f}  optimality gap "
-              f"{est['optimality_gap'].value:.3f}  ({len(m.tasks)} tasks x {m.runs_per_task} runs)")
+              f"median {est['median'].value:.3f}  mean {est['mean'].value:.3f}{shown_gap}  "
+              f"({len(m.tasks)} tasks x {m.runs_per_task} runs)")
     for line in lines:
         print(line)
     if report.warnings:

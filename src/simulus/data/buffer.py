@@ -48,8 +48,11 @@ class PriorityConfig:
     """Prioritized world-model replay (SPEC 5). ``enabled: false`` is the ablation."""
 
     enabled: bool = True
-    alpha: float = 0.3  # fraction of a batch drawn from softmax(losses)
-    initial: float = 10.0  # priority of new entries
+    """Sample world-model segments by their loss (false: uniform replay, the ablation)."""
+    alpha: float = 0.3
+    """Fraction of a batch drawn from softmax(losses), the rest uniform (SPEC 5: 0.3)."""
+    initial: float = 10.0
+    """Priority (loss value) of new entries, so that they are sampled soon (SPEC 5: 10)."""
 
 
 class ReplayBuffer:

@@ -21,25 +21,23 @@ from .spaces import (CanonicalObservation, RescaleActions, ShiftDiscreteActions,
 
 @dataclass
 class EnvConfig:
-    """Which environment to run.
-
-    id: an Atari game (``Breakout``, ``space_invaders``, ``ALE/Pong-v5``: any game ale-py
-      ships, with the Atari 100K protocol), a DMC task (``walker-run``, ``DMC/walker-run-v0``),
-      a Craftax id (``Craftax-Symbolic-v1``) or any registered gymnasium id (``CartPole-v1``).
-    kwargs: extra keyword arguments for the maker.
-    observation: (gymnasium ids) what each key of the env's observation is, for keys the
-      automatic mapping gets wrong or cannot map: ``{key: drop}`` or ``{key: {modality:
-      grid|categorical|vector|image, vocab: ...}}``; a non-Dict observation is the key
-      ``obs``. See :mod:`simulus.envs.spaces`.
-    pixels: (gymnasium ids) observe rendered RGB frames instead, resized to ``size x size``:
-      ``{size: 64}``, optionally ``keep_state: true`` to keep the env's own observation
-      too. See :mod:`simulus.envs.pixels`.
-    """
+    """Which environment to run."""
 
     id: str = "CartPole-v1"
+    """An Atari game (``Breakout``, ``space_invaders``, ``ALE/Pong-v5``: any game ale-py
+    ships, with the Atari 100K protocol), a DMC task (``walker-run``, ``DMC/walker-run-v0``),
+    a Craftax id (``Craftax-Symbolic-v1``) or any registered gymnasium id (``CartPole-v1``)."""
     kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments for the environment's maker."""
     observation: dict[str, Any] | None = None
+    """(gymnasium ids) what each key of the env's observation is, for keys the
+    automatic mapping gets wrong or cannot map: ``{key: drop}`` or ``{key: {modality:
+    grid|categorical|vector|image, vocab: ...}}``; a non-Dict observation is the key
+    ``obs``. See :mod:`simulus.envs.spaces`."""
     pixels: dict[str, Any] | None = None
+    """(gymnasium ids) observe rendered RGB frames instead, resized to ``size x size``:
+    ``{size: 64}``, optionally ``keep_state: true`` to keep the env's own observation
+    too. See :mod:`simulus.envs.pixels`."""
 
 
 def _atari_games() -> tuple[str, ...]:

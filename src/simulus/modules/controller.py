@@ -17,12 +17,18 @@ from .optim import OptimConfig, make_optimizer
 
 @dataclass
 class ImaginationConfig:
+    """How the controller's training data is imagined (SPEC 1, 4, 7)."""
+
     horizon: int = 10
+    """Imagined steps per rollout, H (SPEC 1: Atari 10, DMC 20, Craftax 20)."""
     burn_in: int = 20
+    """Real steps the controller's LSTM is burnt in on before a rollout (SPEC 1: 20)."""
     reward_extrinsic: float = 1.0
+    """Weight of the predicted reward in the controller's reward (Atari 1, DMC 1, Craftax 100)."""
     reward_intrinsic: float = 1.0
-    # False: the "no intrinsic reward" ablation.
+    """Weight of the ensemble-disagreement (JSD) reward (Atari 1, DMC 10, Craftax 1)."""
     intrinsic: bool = True
+    """False: the "no intrinsic reward" ablation."""
 
 
 class ControllerModule(pl.LightningModule):

@@ -10,12 +10,18 @@ from torch import nn
 
 @dataclass
 class OptimConfig:
+    """AdamW settings of one module (SPEC 1)."""
+
     lr: float = 1e-4
+    """Learning rate (SPEC 1: tokenizer 1e-4, world model 2e-4, controller 2e-4)."""
     weight_decay: float = 0.01
+    """AdamW weight decay (SPEC 1: 0.01, 0.05, 0.01)."""
     betas: tuple[float, float] = (0.9, 0.999)
+    """AdamW betas (SPEC 1: 0.9, 0.999)."""
     grad_clip: float = 10.0
-    # World model: decay weight matrices only (no biases, norms, embeddings).
+    """Maximum global gradient norm per update (SPEC 1: 10, 3, 3)."""
     decay_matrices_only: bool = False
+    """Decay weight matrices only, no biases, norms or embeddings (SPEC 1: the world model)."""
 
 
 _NO_DECAY = (nn.Embedding, nn.LayerNorm, nn.GroupNorm, nn.BatchNorm1d, nn.BatchNorm2d)

@@ -24,18 +24,34 @@ from .returns import lambda_returns
 
 @dataclass
 class ControllerConfig:
+    """The LSTM actor-critic on tokens and its losses (SPEC 7)."""
+
     lstm_dim: int = 512
+    """Hidden size of the LSTM (SPEC 7: 512, DMC 384)."""
     fuser: tuple[int, ...] = (512,)
+    """Hidden widths of the MLP that fuses the modality features before the LSTM (Atari [512], DMC [384],
+    Craftax [512, 512])."""
     shared_backbone: bool = True
+    """Actor and critic share one encoder/LSTM core; false gives the critic its own (DMC: false)."""
     embed_dim: int = 64
+    """Embedding width of categorical and grid tokens (SPEC 7: 64)."""
     image_channels: tuple[int, int] = (128, 64)
+    """Output channels of the two convolutions on the image-token latents (SPEC 7: 128, 64)."""
     continuous_levels: int = 51
+    """Uniform levels on [-1, 1] per continuous action dimension, for actor and action tokens (SPEC 2: 51)."""
     critic: HLGaussConfig = field(default_factory=HLGaussConfig)
+    """The critic head: HL-Gauss classification (SPEC 7: 128 bins on [-15, 15])."""
     gamma: float = 0.99
+    """Discount factor of the lambda-returns (SPEC 1: 0.99)."""
     lam: float = 0.95
+    """Lambda of the lambda-returns (SPEC 1: 0.95)."""
     entropy_weight: float = 0.001
+    """Weight of the policy-entropy bonus in the actor loss (SPEC 7: 0.001)."""
     return_scale_window: int = 500
+    """Batches over which the running return scale (percentile range) is averaged (SPEC 7: 500)."""
     return_percentiles: tuple[float, float] = (2.5, 97.5)
+    """Lower and upper percentiles, in %, whose range of lambda-returns scales the advantages (SPEC 7:
+    2.5, 97.5)."""
 
 
 @dataclass

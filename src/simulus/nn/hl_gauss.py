@@ -28,12 +28,18 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class HLGaussConfig:
+    """Regression as classification: an HL-Gauss histogram head in symlog space (SPEC 6)."""
+
     num_bins: int = 128
+    """Uniform bins of the histogram (SPEC 6: 128; the authors' code: 129)."""
     low: float = -15.0
+    """Lower edge of the bins, in symlog space (SPEC 6: -15)."""
     high: float = 15.0
+    """Upper edge of the bins, in symlog space (SPEC 6: 15)."""
     sigma_ratio: float = 0.75
-    # False selects the "no RaC" ablation (plain symlog MSE regression).
+    """Standard deviation of the Gaussian target smoothing, in bin widths (SPEC 6: 0.75)."""
     classification: bool = True
+    """False selects the "no RaC" ablation (plain symlog MSE regression)."""
 
 
 class HLGauss(nn.Module):

@@ -36,20 +36,28 @@ from torch import nn
 
 @dataclass
 class RetNetConfig:
+    """The multi-scale retention backbone of the world model (SPEC 3)."""
+
     d_model: int = 256
+    """Width of the token embeddings and hidden states (Atari 256, DMC 192, Craftax 256)."""
     num_layers: int = 10
+    """Retention layers (Atari 10, DMC 10, Craftax 5)."""
     num_heads: int = 4
+    """Retention heads per layer, each with its own decay (Atari 4, DMC 3, Craftax 4)."""
     ffn_mult: int = 4
+    """Hidden width of the feed-forward block, in multiples of d_model (SPEC 3: 4)."""
     dropout: float = 0.1
-    # Retention memory of the fastest and slowest head, in blocks (SPEC 3).
+    """Dropout probability in every layer (SPEC 1: 0.1)."""
     decay_blocks: tuple[float, float] = (4.0, 16.0)
-    # Training-time chunk length in blocks; the result does not depend on it (the
-    # tests prove every chunk length equal to the recurrence). The reference used
-    # 5; 1 is about 10% faster and smaller here (benchmarks/wm_step.py).
+    """Retention memory of the fastest and slowest head, in blocks (SPEC 3: Atari [4, 16], DMC [2, 2],
+    Craftax [8, 40])."""
     chunk_blocks: int = 1
-    # Recompute each layer in the backward pass instead of storing its
-    # activations: about a third more compute for a fraction of the memory.
+    """Training-time chunk length in blocks; the result does not depend on it (the
+    tests prove every chunk length equal to the recurrence). The reference used
+    5; 1 is about 10% faster and smaller here (benchmarks/wm_step.py)."""
     activation_checkpointing: bool = False
+    """Recompute each layer in the backward pass instead of storing its
+    activations: about a third more compute for a fraction of the memory."""
 
 
 def retention_decays(tokens_per_block: int, decay_blocks: tuple[float, float], num_heads: int) -> torch.Tensor:

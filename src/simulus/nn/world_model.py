@@ -24,14 +24,19 @@ from .retnet import RetNet, RetNetConfig
 
 @dataclass
 class WorldModelConfig:
+    """The RetNet world model with parallel observation prediction (SPEC 3, 4)."""
+
     retnet: RetNetConfig = field(default_factory=RetNetConfig)
+    """The RetNet backbone (Atari: 10 layers, 4 heads, d_model 256)."""
     ensemble_size: int = 4
+    """Observation heads of the ensemble whose disagreement is the intrinsic reward (SPEC 4: 4)."""
     reward: HLGaussConfig = field(default_factory=HLGaussConfig)
-    # Real blocks the model is primed with before imagination; the observation
-    # loss skips the first ``context`` blocks of a training segment.
+    """The reward head: HL-Gauss classification (SPEC 6: 128 bins on [-15, 15])."""
     context: int = 2
-    # Length of a training segment, in blocks.
+    """Real blocks the model is primed with before imagination; the observation
+    loss skips the first ``context`` blocks of a training segment (SPEC 1: 2, DMC 1)."""
     segment_blocks: int = 10
+    """Length of a training segment, in blocks (SPEC 1: Atari 10)."""
 
 
 @dataclass

@@ -49,42 +49,39 @@ __all__ = [
 
 @dataclass
 class ImageTokenizerConfig:
-    """Shape and loss settings of the image VQ-VAE.
-
-    Attributes:
-        image_size: height and width of the (square) input frames.
-        in_channels: colour channels of a frame (3 for RGB).
-        base_channels: channels after the encoder's first conv.
-        channel_mult: channel multipliers per resolution level; one stride-2
-            block (and one x2 decoder block) per step between levels, so
-            ``(1, 2, 4, 8)`` gives 64->128->256->512 with three downsamples.
-        embed_dim: dimension of a latent / codebook vector.
-        codebook_size: number of codebook entries (the token vocabulary).
-        commitment_weight: weight of ``||z - sg(e)||^2``.
-        perceptual_weight: weight of the LPIPS term; 0 disables it and the
-            pretrained VGG16 / LPIPS weights are then not needed.
-        perceptual_weights_path: folder (or combined file) holding the LPIPS
-            weights; see :meth:`simulus.nn.perceptual.LPIPS.from_pretrained`.
-        num_groups: GroupNorm groups.
-        norm_eps: GroupNorm epsilon.
-        fused_upsample: evaluate "upsample x2 + conv3x3" as one folded
-            transposed convolution (identical function, fewer FLOPs).
-        channels_last: keep weights and activations in channels-last layout.
-    """
+    """Shape and loss settings of the image VQ-VAE (SPEC 2)."""
 
     image_size: int = 64
+    """Height and width of the (square) input frames, in pixels (SPEC 2: 64)."""
     in_channels: int = 3
+    """Colour channels of a frame (3 for RGB)."""
     base_channels: int = 64
+    """Channels after the encoder's first conv (SPEC 2: 64)."""
     channel_mult: tuple[int, ...] = (1, 2, 4, 8)
+    """Channel multipliers per resolution level; one stride-2
+    block (and one x2 decoder block) per step between levels, so
+    ``(1, 2, 4, 8)`` gives 64->128->256->512 with three downsamples (SPEC 2)."""
     embed_dim: int = 256
+    """Dimension of a latent / codebook vector; must equal the world model's d_model (SPEC 2: 256)."""
     codebook_size: int = 512
+    """Number of codebook entries, the image-token vocabulary (SPEC 2: 512)."""
     commitment_weight: float = 1.0
+    """Weight of the commitment loss ``||z - sg(e)||^2`` (SPEC 2: 1)."""
     perceptual_weight: float = 1.0
+    """Weight of the LPIPS term (SPEC 2: 1); 0 disables it and the
+    pretrained VGG16 / LPIPS weights are then not needed."""
     perceptual_weights_path: str | None = None
+    """Folder (or combined file) holding the LPIPS weights (null: $SIMULUS_WEIGHTS_DIR
+    and the torch hub cache); see :meth:`simulus.nn.perceptual.LPIPS.from_pretrained`."""
     num_groups: int = 8
+    """GroupNorm groups (SPEC 2: 8)."""
     norm_eps: float = 1e-6
+    """GroupNorm epsilon (SPEC 2: 1e-6)."""
     fused_upsample: bool = True
+    """Evaluate "upsample x2 + conv3x3" as one folded
+    transposed convolution (identical function, fewer FLOPs)."""
     channels_last: bool = True
+    """Keep weights and activations in channels-last layout."""
 
     def __post_init__(self) -> None:
         self.channel_mult = tuple(int(m) for m in self.channel_mult)

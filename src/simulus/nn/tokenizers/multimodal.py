@@ -21,11 +21,16 @@ class TokenizerConfig:
     arguments of :class:`simulus.nn.tokenizers.image.ImageTokenizerConfig`."""
 
     image: dict[str, Any] = field(default_factory=dict)
+    """Image VQ-VAE settings, the fields of ImageTokenizerConfig (image_size, base_channels, channel_mult,
+    embed_dim, codebook_size, commitment_weight, perceptual_weight, ...; e.g. ``{perceptual_weight: 0}``)."""
     vector_outer: float = 6.0
+    """Vector tokenizer: the quantisation levels span [-vector_outer, vector_outer] in symlog space (SPEC 2: 6)."""
     vector_points_per_segment: int = 32
-    # Frames the image encoder tokenizes at once when it only infers (bounds the
-    # memory of tokenizing e.g. 128 segments x 22 frames for the controller).
+    """Vector tokenizer: levels per segment [0, ln(1+pi)] and [ln(1+pi), outer] of each side, sharing endpoints
+    (SPEC 2: 32, so 125 levels)."""
     encode_chunk: int = 256
+    """Frames the image encoder tokenizes at once when it only infers (bounds the
+    memory of tokenizing e.g. 128 segments x 22 frames for the controller)."""
 
 
 def build_modality_tokenizer(spec: ModalitySpec, cfg: TokenizerConfig) -> ModalityTokenizer:
