@@ -29,6 +29,7 @@ import torch
 from _measure import instrument, machine_fraction, peaks
 
 from simulus.modules.controller import ControllerModule, ImaginationConfig
+from simulus.modules.optim import OptimConfig, make_optimizer
 from simulus.nn import imagination
 from simulus.nn.controller import ControllerConfig
 from simulus.nn.factory import build_networks
@@ -65,7 +66,7 @@ def main() -> None:
                           ControllerConfig())
     module = ControllerModule(nets.controller, None, ImaginationConfig(horizon=args.horizon, burn_in=args.burn_in),
                               nets.tokenizer, nets.world_model, nets.action_tokenizer)
-    opt = torch.optim.AdamW(nets.controller.parameters(), lr=2e-4, weight_decay=0.01)
+    opt = make_optimizer(nets.controller, OptimConfig(lr=2e-4, weight_decay=0.01, grad_clip=3.0))  # the project's (fused)
     L = args.burn_in + nets.world_model.cfg.context
     batch = {"obs": {"image": torch.randint(0, 256, (args.batch, L, 64, 64, 3), dtype=torch.uint8)},
              "actions": torch.randint(0, 6, (args.batch, L)), "mask": torch.ones(args.batch, L)}

@@ -23,6 +23,7 @@ import time
 import torch
 from _measure import instrument, machine_fraction, peaks, state_bytes
 
+from simulus.modules.optim import OptimConfig, make_optimizer
 from simulus.nn.retnet import RetNetConfig
 from simulus.nn.world_model import TokenLayout, WorldModel, WorldModelConfig
 
@@ -88,7 +89,8 @@ def main() -> None:
     model = WorldModel(layout, WorldModelConfig(retnet=RetNetConfig(
         chunk_blocks=args.chunk_blocks, activation_checkpointing=args.checkpointing, **net_kw)))
     n_params = sum(p.numel() for p in model.parameters())
-    opt = torch.optim.AdamW(model.parameters(), lr=2e-4)
+    # the project's world-model optimiser (fused AdamW, weight decay on matrices only, SPEC 1)
+    opt = make_optimizer(model, OptimConfig(lr=2e-4, weight_decay=0.05, grad_clip=3.0, decay_matrices_only=True))
     data = make_batch(layout, batch, blocks, net_kw["d_model"])
     tokens = layout.tokens_per_block
     print(f"{args.benchmark}: {n_params:,} parameters, batch {batch} x {blocks} blocks x {tokens} tokens, "

@@ -41,4 +41,11 @@ def param_groups(module: nn.Module, cfg: OptimConfig) -> list[dict]:
 
 
 def make_optimizer(module: nn.Module, cfg: OptimConfig) -> torch.optim.Optimizer:
-    return torch.optim.AdamW(param_groups(module, cfg), lr=cfg.lr, betas=tuple(cfg.betas))
+    """AdamW, fused where torch has the fused kernel for the parameters' device (CPU and
+    CUDA): one kernel for all parameters and no per-parameter ``step.item()`` (a host sync
+    per parameter on a GPU); the same update as the for-each AdamW up to float rounding."""
+    groups = param_groups(module, cfg)
+    devices = {p.device.type for g in groups for p in g["params"]}
+    floating = all(p.is_floating_point() for g in groups for p in g["params"])
+    fused = floating and devices <= {"cpu", "cuda"}
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas), fused=fused or None)

@@ -139,14 +139,16 @@ class ReturnScale(nn.Module):
     def update(self, returns: torch.Tensor) -> torch.Tensor:
         flat = returns.detach().float().flatten()
         lo, hi = torch.quantile(flat, torch.tensor([p / 100 for p in self.percentiles], device=flat.device))
-        self.ranges[self.count % self.ranges.numel()] = hi - lo
+        # tensor arithmetic only: no value read back to the host (no device sync per step)
+        self.ranges.index_copy_(0, (self.count % self.ranges.numel()).view(1), (hi - lo).view(1).to(self.ranges))
         self.count += 1
         return self.value
 
     @property
     def value(self) -> torch.Tensor:
-        n = int(min(self.count.item(), self.ranges.numel()))
-        return self.ranges[:n].mean() if n else self.ranges.new_tensor(0.0)
+        """Mean of the stored ranges (0 before the first): unfilled slots are zeros."""
+        n = torch.clamp(self.count, max=self.ranges.numel())
+        return self.ranges.sum() / n.clamp_min(1).to(self.ranges)
 
 
 @dataclass
@@ -210,7 +212,8 @@ class Controller(nn.Module):
         return self.value_fn.predict(self.value_logits(state))
 
     def distribution(self, logits: torch.Tensor, temperature: float = 1.0) -> torch.distributions.Categorical:
-        return torch.distributions.Categorical(logits=logits.float() / temperature)
+        # validate_args=False: the checks read values back to the host (a device sync each call)
+        return torch.distributions.Categorical(logits=logits.float() / temperature, validate_args=False)
 
     def index_to_action(self, index: torch.Tensor) -> torch.Tensor:
         """Sampled index (discrete action, or per-dimension level) -> env action."""

@@ -59,7 +59,7 @@ def imagine(world_model: WorldModel, controller: Controller, obs_tokens: dict[st
     L = mask.shape[1]
     if L < context:
         raise ValueError(f"a segment of {L} steps cannot hold {context} context blocks")
-    if not bool(mask[:, L - context:].all()):
+    if mask.device.type == "cpu" and not bool(mask[:, L - context:].all()):  # a check that would sync a GPU
         raise ValueError("the world-model context steps of every segment must be real (mask 1)")
     with torch.no_grad():
         state = burn_in(controller, {k: v[:, : L - 1] for k, v in obs_tokens.items()}, actions[:, : L - 1],

@@ -133,7 +133,8 @@ def sample_tokens(logits: dict[str, list[torch.Tensor]], temperature: float = 1.
     out = {}
     for kind, channels in logits.items():
         samples = [
-            torch.distributions.Categorical(logits=lg.float() / temperature).sample() for lg in channels
+            torch.distributions.Categorical(logits=lg.float() / temperature, validate_args=False).sample()
+            for lg in channels
         ]
         out[kind] = samples[0] if len(samples) == 1 and kind != "grid" else torch.stack(samples, -1)
     return out
@@ -215,11 +216,15 @@ class WorldModel(nn.Module):
         term_loss = F.cross_entropy(term_logits.flatten(0, 1), terminated.long().flatten(), reduction="none").view(b, T)
 
         # Ensemble on stop-gradient features; member m trains on its own share of the batch.
-        owner = torch.randperm(b, device=mask.device) % len(self.ensemble)
+        # Row i belongs to member perm[i] % M for a random permutation perm: member m owns the
+        # rows where perm takes the values m, m + M, ...: argsort(perm)[m::M], a size known
+        # without reading the permutation back (no nonzero: no device sync).
+        n_members = len(self.ensemble)
+        where = torch.argsort(torch.randperm(b, device=mask.device))
         ens_ce = torch.zeros_like(obs_ce)
         feats = pop[:, :T].detach()
         for m, head in enumerate(self.ensemble):
-            rows = (owner == m).nonzero().squeeze(-1)
+            rows = where[m::n_members]
             if rows.numel():
                 member_logits = head(feats[rows])
                 ens_ce[rows] = observation_ce(member_logits, {k: v[rows] for k, v in obs_tokens.items()})
