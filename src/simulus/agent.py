@@ -35,8 +35,11 @@ class OptimizersConfig:
     """AdamW settings per module (SPEC 1)."""
 
     tokenizer: OptimConfig = field(default_factory=lambda: OptimConfig(1e-4, 0.01, (0.9, 0.999), 10.0))
+    """Tokenizer optimiser (SPEC 1: lr 1e-4, weight decay 0.01, grad clip 10)."""
     world_model: OptimConfig = field(default_factory=lambda: OptimConfig(2e-4, 0.05, (0.9, 0.999), 3.0, True))
+    """World-model optimiser (SPEC 1: lr 2e-4, weight decay 0.05 on weight matrices only, grad clip 3)."""
     controller: OptimConfig = field(default_factory=lambda: OptimConfig(2e-4, 0.01, (0.9, 0.999), 3.0))
+    """Controller optimiser (SPEC 1: lr 2e-4, weight decay 0.01, grad clip 3)."""
 
 
 class ActingPolicy:
@@ -111,7 +114,18 @@ class ActingPolicy:
 
 class SimulusAgent(pl.LightningModule):
     """The whole agent. Networks are built in :meth:`setup`, from the
-    environment's observation and action specs (the DataModule's)."""
+    environment's observation and action specs (the DataModule's).
+
+    Args:
+      schedule: the epoch loop: collection, then tokenizer, world-model and controller
+        updates (SPEC 1).
+      tokenizer: the per-modality observation tokenizers (SPEC 2).
+      world_model: the RetNet world model and its heads (SPEC 3, 4).
+      controller: the LSTM actor-critic on tokens (SPEC 7).
+      imagination: the rollouts in the world model that train the controller (SPEC 7).
+      optim: AdamW settings per module (SPEC 1).
+      variant: the name of this configuration in reports (ablations set their own).
+    """
 
     PHASES = ("tokenizer", "world_model", "controller")
 
@@ -262,8 +276,13 @@ class SimulusAgent(pl.LightningModule):
     def training_step(self, batch: dict, batch_idx: int) -> None:
         phase = batch["phase"]
         self.current_phase = phase
+        if batch_idx == 0 or getattr(self, "_phase_timer", None) is None:  # a new epoch: its phase times start at 0
+            from .logger import PhaseTimer
+
+            self._phase_timer = PhaseTimer()
         if phase == "collect":
             self.collect(batch["steps"])
+            self._stage_phase_time(phase, batch["steps"])
             return
         module = getattr(self, phase)
         if phase != "tokenizer" and "image" in self.datamodule.obs_spec and "frame_indices" in batch:
@@ -278,6 +297,7 @@ class SimulusAgent(pl.LightningModule):
         opt = (opts if isinstance(opts, list) else [opts])[self.active_phases.index(phase)]
         opt.zero_grad(set_to_none=True)
         self.manual_backward(out.loss)
+        grad_norm = self._grad_norm(opt)  # before clipping; reads the gradients only
         self.clip_gradients(opt, gradient_clip_val=module.optim.grad_clip, gradient_clip_algorithm="norm")
         opt.step()
         if phase == "tokenizer":
@@ -289,6 +309,37 @@ class SimulusAgent(pl.LightningModule):
         self.log(f"{phase}/loss", out.loss.detach(), on_step=False, on_epoch=True, batch_size=1, sync_dist=sync)
         self.log_dict({f"{phase}/{k}": v for k, v in out.logs.items()}, on_step=False, on_epoch=True, batch_size=1,
                       sync_dist=sync)
+        self.log(f"{phase}/grad_norm", grad_norm, on_step=False, on_epoch=True, batch_size=1, sync_dist=sync)
+        self.log(f"{phase}/lr", float(opt.optimizer.param_groups[0]["lr"]), on_step=False, on_epoch=True, batch_size=1,
+                 sync_dist=sync)
+        self._stage_phase_time(phase, 1)
+
+    def _grad_norm(self, opt) -> torch.Tensor:
+        """The total 2-norm of the optimiser's gradients before clipping: what
+        ``torch.nn.utils.clip_grad_norm_`` (Lightning's ``clip_gradients``) computes and
+        clips to, over the same parameters; under a 16-bit grad scaler, of the unscaled
+        gradients."""
+        grads = [p.grad for group in opt.optimizer.param_groups for p in group["params"] if p.grad is not None]
+        if not grads:
+            return torch.zeros((), device=self.device)
+        total = getattr(torch.nn.utils, "get_total_norm", None)
+        norm = (total(grads, 2.0) if total is not None
+                else torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.detach(), 2.0) for g in grads]), 2.0))
+        scaler = getattr(self.trainer.precision_plugin, "scaler", None)
+        if scaler is not None and scaler.is_enabled():
+            norm = norm / scaler.get_scale()
+        return norm.detach()
+
+    def _stage_phase_time(self, phase: str, count: int) -> None:
+        """The epoch's wall time per phase, for the loggers that take staged metrics
+        (``simulus.logger.SimulusTensorBoardLogger``), never through ``self.log``: timings
+        differ between two runs, logged metrics must not (``tests/test_exact_resume.py``)."""
+        self._phase_timer.lap(phase, count)
+        staged = [lg for lg in self.loggers if hasattr(lg, "stage")]
+        if staged:
+            metrics = self._phase_timer.metrics()
+            for lg in staged:
+                lg.stage(metrics)
 
     def on_train_epoch_end(self) -> None:
         self.current_phase = "done"

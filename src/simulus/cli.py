@@ -408,33 +408,28 @@ def expand_video_args(argv: list[str]) -> list[str]:
     The callback goes after the last ``--config`` (a config's callback list would replace it),
     so ``--trainer.callbacks.<arg>`` right after ``--video DIR`` sets the video callback's own
     arguments."""
-    out, added, after_config = [], [], 0
-    i = 0
+    out, video, at, after_config, i = [], None, 0, 0, 0
     while i < len(argv):
         arg = argv[i]
         if arg == "--video" or arg.startswith("--video="):
-            if arg == "--video":
-                if i + 1 >= len(argv) or argv[i + 1].startswith("--"):
-                    raise ValueError("--video needs a directory: --video DIR writes the episode videos there")
-                value, i = argv[i + 1], i + 2
-            else:
-                value, i = arg.split("=", 1)[1], i + 1
-            added.append(len(out))
-            out += [f"--trainer.callbacks+={VIDEO_CALLBACK}", f"--trainer.callbacks.dir={value}"]
+            if video is not None:
+                raise ValueError("--video is given twice: one directory takes all the videos")
+            if arg == "--video" and (i + 1 >= len(argv) or argv[i + 1].startswith("--")):
+                raise ValueError("--video needs a directory: --video DIR writes the episode videos there")
+            value = argv[i + 1] if arg == "--video" else arg.split("=", 1)[1]
+            video, at = [f"--trainer.callbacks+={VIDEO_CALLBACK}", f"--trainer.callbacks.dir={value}"], len(out)
+            i += 2 if arg == "--video" else 1
             continue
         out.append(arg)
-        if arg == "--config" and i + 1 < len(argv):
-            out.append(argv[i + 1])
-            i += 1
-            after_config = len(out)
-        elif arg.startswith("--config="):
+        if arg.startswith("--config"):
+            if arg == "--config" and i + 1 < len(argv):
+                i += 1
+                out.append(argv[i])
             after_config = len(out)
         i += 1
-    if added and added[0] < after_config:  # a --config after --video: move the callback behind it
-        moved = [a for k in added for a in out[k:k + 2]]
-        rest = [a for k, a in enumerate(out) if not any(s <= k < s + 2 for s in added)]
-        cut = after_config - 2 * sum(1 for s in added if s < after_config)
-        out = rest[:cut] + moved + rest[cut:]
+    if video is not None:
+        at = max(at, after_config)
+        out[at:at] = video
     return out
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
 
 
@@ -70,19 +71,56 @@ def open_loop_rollout(agent, obs: dict[str, torch.Tensor], actions: torch.Tensor
         wm.train(was_training)
 
 
-def frame_grid(rows: list[torch.Tensor]) -> torch.Tensor:
-    """Rows of frames, each (N, H, W, 3) in [0, 1] or uint8, -> one image (3, rows*H, N*W)."""
+def text_image(text: str, height: int, width: int | None = None, color=(255, 255, 255)) -> torch.Tensor:
+    """``text`` in Pillow's default font on black, (height, width, 3) float in [0, 1]
+    (width: the text's own, plus a margin, when None)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    font = ImageFont.load_default()
+    left, top, right, bottom = font.getbbox(text)
+    width = right - left + 8 if width is None else width
+    image = Image.new("RGB", (max(width, 1), height))
+    ImageDraw.Draw(image).text((4, max((height - (bottom - top)) // 2 - top, 0)), text, fill=color, font=font)
+    return torch.from_numpy(np.asarray(image).copy()).float() / 255.0
+
+
+def frame_grid(rows: list[torch.Tensor], labels: list[str] | None = None, divider: int | None = None) -> torch.Tensor:
+    """Rows of frames, each (N, H, W, 3) in [0, 1] or uint8, -> one image (3, rows*H, N*W).
+
+    ``labels`` (one per row) adds a column on the left naming each row; ``divider`` draws
+    a red line before column ``divider`` (where an open-loop rollout's real context ends)."""
     out = []
     for row in rows:
         row = row.float() / 255.0 if row.dtype == torch.uint8 else row.float()
         out.append(torch.cat(list(row.cpu()), dim=1))  # (H, N*W, 3)
+    if divider is not None and 0 < divider < rows[0].shape[0]:
+        x = divider * rows[0].shape[2]
+        for line in out:
+            line[:, x - 1: x + 1] = torch.tensor([1.0, 0.0, 0.0])
+    if labels is not None:
+        if len(labels) != len(rows):
+            raise ValueError(f"frame_grid: {len(labels)} labels for {len(rows)} rows")
+        from PIL import ImageFont
+
+        font = ImageFont.load_default()
+        width = max(font.getbbox(text)[2] for text in labels) + 8
+        out = [torch.cat([text_image(text, line.shape[0], width), line], dim=1) for text, line in zip(labels, out)]
     return torch.cat(out, dim=0).permute(2, 0, 1).clamp(0, 1)
 
 
 class ImageLoggingCallback(pl.Callback):
-    """Every ``every_n_epochs``: TensorBoard images of real frames over their
-    reconstructions, and real segments over the world model's open-loop
-    prediction (real context frames, then decoded predicted frames)."""
+    """Every ``every_n_epochs``: TensorBoard images (at the env-step count) of real frames
+    over their reconstructions, and real segments over the world model's open-loop
+    prediction (real context frames, a red line, then decoded predicted frames), each row
+    labelled. Draws its samples with its own generator and restores every RNG it touches,
+    so training goes on as it would without it.
+
+    Args:
+      every_n_epochs: logging interval, in epochs (0: never).
+      frames: real frames shown over their reconstructions.
+      rollouts: real segments shown over the world model's open-loop predictions.
+      rollout_steps: predicted steps per open-loop rollout, after the world model's context.
+    """
 
     def __init__(self, every_n_epochs: int = 10, frames: int = 8, rollouts: int = 2, rollout_steps: int = 10):
         self.every_n_epochs = every_n_epochs
@@ -99,15 +137,27 @@ class ImageLoggingCallback(pl.Callback):
         experiment = getattr(trainer.logger, "experiment", None)
         if experiment is None or not hasattr(experiment, "add_image"):
             return
-        frames = dm.buffer.sample_frames(self.frames)["image"]
-        experiment.add_image("tokenizer/reconstructions", frame_grid([frames, reconstruct(pl_module, frames)]),
-                             trainer.global_step)
-        context = pl_module.world_model_cfg.context
-        seg = dm.buffer.sample_segments(self.rollouts, context + self.rollout_steps, prioritized=False)
-        predicted = open_loop_rollout(pl_module, seg["obs"], seg["actions"], context)["image"]
-        rows = []
+        from .logger import env_step
+        from .rng import capture_rng, restore_rng
+
+        step = env_step(trainer)
+        generator = dm.buffer.generator
+        saved, saved_buffer = capture_rng(), generator.get_state()
+        generator.manual_seed(epoch)  # this callback's own draws, reproducible per epoch
+        try:
+            frames = dm.buffer.sample_frames(self.frames)["image"]
+            experiment.add_image("tokenizer/reconstructions",
+                                 frame_grid([frames, reconstruct(pl_module, frames)], labels=["real", "reconstructed"]),
+                                 step)
+            context = pl_module.world_model_cfg.context
+            seg = dm.buffer.sample_segments(self.rollouts, context + self.rollout_steps, prioritized=False)
+            predicted = open_loop_rollout(pl_module, seg["obs"], seg["actions"], context)["image"]
+        finally:
+            generator.set_state(saved_buffer)
+            restore_rng(saved)
+        rows, labels = [], []
         for b in range(self.rollouts):
             real = seg["obs"]["image"][b]
-            rows.append(real)
-            rows.append(torch.cat([real[:context].float() / 255.0, predicted[b].cpu()], 0))
-        experiment.add_image("world_model/open_loop_rollout", frame_grid(rows), trainer.global_step)
+            rows += [real, torch.cat([real[:context].float() / 255.0, predicted[b].cpu()], 0)]
+            labels += [f"real {b + 1}", f"imagined {b + 1}"]
+        experiment.add_image("world_model/open_loop_rollout", frame_grid(rows, labels=labels, divider=context), step)

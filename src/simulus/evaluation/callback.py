@@ -36,7 +36,9 @@ def _sigterm_flag():
 
 
 class EvaluationCallback(pl.Callback):
-    """Args:
+    """Evaluates the agent on test environments every few epochs and at the end of fit (SPEC 1).
+
+    Args:
       every_n_epochs: periodic evaluation interval (0: never).
       episodes: episodes of a periodic evaluation.
       final_episodes: episodes of the final evaluation (the run's score).
