@@ -17,6 +17,9 @@ import json
 import os
 import shutil
 import signal
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -389,3 +392,23 @@ def test_simulus_cli_dispatches_sweep(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         cli_main(["sweep", "status", str(tmp_path)])
     assert exit_info.value.code == 2 and "not a sweep directory" in capsys.readouterr().err
+
+
+def test_importing_the_sweep_leaves_the_process_logging_alone():
+    """submitit's import-time dictConfig would close every handler (absl's closes its stream:
+    the process's stderr under pytest) and disable every existing logger."""
+    code = textwrap.dedent("""
+        import io, logging, sys
+        stream = io.StringIO()
+        handler = logging.StreamHandler(stream)
+        mine = logging.getLogger("lightning.pytorch")
+        mine.addHandler(handler)
+        from simulus import sweep  # imports submitit
+        import submitit
+        assert not mine.disabled and handler in mine.handlers, "existing logger disabled"
+        mine.warning("still here")
+        assert "still here" in stream.getvalue()
+        assert logging.getLogger("submitit").handlers
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr

@@ -149,6 +149,37 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
+def import_submitit():
+    """``import submitit`` without its logging set-up. At import, submitit calls
+    ``logging.config.dictConfig``, which closes every logging handler of the process and
+    disables every logger that exists (Lightning's and Simulus's among them); absl's
+    handler (dm_control's) closes its stream on close, which may be the process's stderr.
+    Here that step is skipped (``SUBMITIT_LOG_LEVEL=NOCONFIG`` for the import only) and
+    submitit's own logger gets one handler of its own: warnings on stderr."""
+    if "submitit" not in sys.modules:
+        import logging
+
+        previous = os.environ.get("SUBMITIT_LOG_LEVEL")
+        os.environ["SUBMITIT_LOG_LEVEL"] = "NOCONFIG"
+        try:
+            import submitit  # noqa: F401
+        finally:
+            if previous is None:
+                os.environ.pop("SUBMITIT_LOG_LEVEL", None)
+            else:
+                os.environ["SUBMITIT_LOG_LEVEL"] = previous
+        logger = logging.getLogger("submitit")
+        if not logger.handlers:
+            handler = logging.StreamHandler()
+            handler.setFormatter(logging.Formatter("%(name)s %(levelname)s (%(asctime)s) - %(message)s"))
+            logger.addHandler(handler)
+            logger.setLevel(logging.WARNING)
+    return sys.modules["submitit"]
+
+
+import_submitit()  # at once: any later ``from submitit... import`` must not configure logging
+
+
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     """Write ``text`` to ``path`` atomically: a temporary file beside it, fsync, ``os.replace``,
     fsync of the directory. A reader sees the old file or the new one, never half of one."""
@@ -538,7 +569,7 @@ def _submitit_job_id() -> str | None:
     if not os.environ.get("SUBMITIT_EXECUTOR"):
         return None
     with contextlib.suppress(Exception):
-        import submitit
+        submitit = import_submitit()
 
         return str(submitit.JobEnvironment().job_id)
     return None
@@ -1088,7 +1119,7 @@ def launch_local(sweep_dir: Path, manifest: dict, runs: Sequence[dict], settings
     """Run ``runs`` on this machine through submitit's local executor, at most
     ``settings['parallelism']`` at a time (one GPU each, round robin, when there are GPUs);
     blocks until they end and returns their statuses. Ctrl-C stops them (resumable)."""
-    import submitit
+    submitit = import_submitit()
 
     parallelism = max(1, int(settings.get("parallelism") or 1))
     gpus = settings.get("gpus")
@@ -1169,7 +1200,7 @@ def _slurm_parameters(settings: dict, sweep_dir: Path) -> dict[str, Any]:
 def slurm_executor(sweep_dir: Path, settings: dict):
     """A ``submitit.SlurmExecutor`` with the sweep's ``--slurm.*`` settings (one node, one task
     per run; submitit's preemption signal ``signal_delay_s`` before the time limit)."""
-    import submitit
+    submitit = import_submitit()
 
     try:
         executor = submitit.SlurmExecutor(folder=sweep_dir / SUBMITIT_DIRNAME / "%j",

@@ -174,12 +174,21 @@ def register_dmc_envs() -> None:
 def _import_suite():
     """Import ``dm_control.suite`` with a headless-safe default GL backend."""
     os.environ.setdefault("MUJOCO_GL", "disabled")
+    import logging
+
+    before = list(logging.root.handlers)
     try:
         from dm_control import suite
     except ImportError as exc:  # pragma: no cover - depends on the install
         raise ImportError(
             "DMC environments need dm_control and mujoco: pip install 'simulus[dmc]'"
         ) from exc
+    finally:
+        # a module-level logging call in dm_control's import configures the root logger with a
+        # handler bound to the sys.stderr of that moment (a closed one later, under pytest or any
+        # stderr redirection); logging stays the application's to configure
+        for handler in [h for h in logging.root.handlers if h not in before]:
+            logging.root.removeHandler(handler)
     return suite
 
 
