@@ -384,3 +384,16 @@ def test_multimodal_image_encoding_in_chunks_matches_one_batch():
     chunked = tok.encode({"image": frames})["image"]
     assert chunked.shape == (3, 4, 64)
     torch.testing.assert_close(chunked, tok.tokenizers["image"].encode(frames))
+
+
+def test_simulus_fit_without_weights_says_one_paragraph_and_exits_2(no_weights_anywhere, capsys):
+    """Issue 14: no traceback, both ways out named."""
+    from simulus.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["fit", "--config", "tiny", "--data.env.id", "Breakout", "--model.tokenizer.image.perceptual_weight", "1",
+              "--trainer.default_root_dir", str(no_weights_anywhere / "run")])
+    err = capsys.readouterr().err
+    assert info.value.code == 2
+    assert err.strip().splitlines()[-1].startswith("simulus: ") and "Traceback" not in err
+    assert "simulus fetch-weights" in err and "perceptual_weight 0" in err
