@@ -395,5 +395,5 @@ def test_simulus_fit_without_weights_says_one_paragraph_and_exits_2(no_weights_a
               "--trainer.default_root_dir", str(no_weights_anywhere / "run")])
     err = capsys.readouterr().err
     assert info.value.code == 2
-    assert err.strip().splitlines()[-1].startswith("simulus: ") and "Traceback" not in err
+    assert "\nsimulus: The perceptual (LPIPS) loss needs pretrained weights" in "\n" + err and "Traceback" not in err
     assert "simulus fetch-weights" in err and "perceptual_weight 0" in err
