@@ -29,35 +29,13 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 
-TMP_MARK = ".tmp-"  # temporary files: ``.<name>.tmp-<pid>``
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+from .atomic import TMP_MARK, atomic_write, fsync_dir
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
-    """``torch.save`` to ``path`` through a temporary file beside it: fsync, rename, fsync the directory."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
+    """``torch.save`` to ``path`` through a temporary file beside it (:func:`simulus.atomic.atomic_write`)."""
+    with atomic_write(path, "wb") as f:
+        torch.save(obj, f)
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -187,7 +165,7 @@ class RunCheckpoint(ModelCheckpoint):
                 atomic_torch_save(torch.load(filepath, map_location="cpu", weights_only=True), linkpath)
             else:
                 os.replace(tmp, linkpath)
-                _fsync_dir(Path(linkpath).parent)
+                fsync_dir(Path(linkpath).parent)
         trainer.strategy.barrier()
 
     def _should_skip_saving_checkpoint(self, trainer) -> bool:

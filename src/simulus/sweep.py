@@ -44,13 +44,14 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
+
+from .atomic import write_text_atomic
 
 __all__ = [
     "MANIFEST_FILENAME",
@@ -140,15 +141,6 @@ def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
 
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def import_submitit():
     """``import submitit`` without its logging set-up. At import, submitit calls
     ``logging.config.dictConfig``, which closes every logging handler of the process and
@@ -180,30 +172,8 @@ def import_submitit():
 import_submitit()  # at once: any later ``from submitit... import`` must not configure logging
 
 
-def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to ``path`` atomically: a temporary file beside it, fsync, ``os.replace``,
-    fsync of the directory. A reader sees the old file or the new one, never half of one."""
-    from .evaluation.results import public_file_mode
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", suffix=".tmp", dir=path.parent)
-    os.chmod(tmp, public_file_mode())  # mkstemp's 0600 would hide the file from other users of a cluster
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
 def write_json_atomic(path: str | os.PathLike[str], data: Any) -> Path:
-    """Write ``data`` as JSON to ``path`` atomically (:func:`write_text_atomic`)."""
+    """Write ``data`` as JSON to ``path`` atomically (:func:`simulus.atomic.write_text_atomic`)."""
     return write_text_atomic(path, json.dumps(data, indent=2, default=str) + "\n")
 
 

@@ -28,15 +28,16 @@ the files: steps written after that checkpoint are overwritten as collection goe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
+import functools
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..atomic import write_text_atomic
 from ..spec import ActionSpec, ObsSpec
 
 _DTYPES = {"image": np.uint8, "vector": np.float32, "categorical": np.int64, "grid": np.int64}
@@ -72,6 +73,7 @@ class ReplayBuffer:
         self._alloc(max(capacity, self._rows_found, 1))
 
     # ----------------------------------------------------------------- storage
+    @functools.cached_property
     def layout(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         """Every field's per-step shape and dtype."""
         act_shape = (self.action_spec.n,) if self.action_spec.kind == "continuous" else ()
@@ -81,9 +83,20 @@ class ReplayBuffer:
                    episode_start=((), np.int64), episode_end=((), np.int64), priority=((), np.float32))
         return {k: (shape, np.dtype(dtype)) for k, (shape, dtype) in out.items()}
 
-    def _fields(self, n: int) -> dict[str, np.ndarray]:
-        out = {k: np.zeros((n, *shape), dtype) for k, (shape, dtype) in self.layout().items()}
-        out["episode_end"][:] = -1
+    @property
+    def appended(self) -> tuple[str, ...]:
+        """The fields that never change once a step is written (disk storage keeps them in files)."""
+        return tuple(k for k in self.layout if k not in MUTABLE)
+
+    def _step_bytes(self, field: str) -> int:
+        shape, dtype = self.layout[field]
+        return int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+
+    def _fields(self, n: int, names=None) -> dict[str, np.ndarray]:
+        """In-memory arrays of ``n`` steps for ``names`` (all fields by default)."""
+        out = {k: np.zeros((n, *self.layout[k][0]), self.layout[k][1]) for k in (names or self.layout)}
+        if "episode_end" in out:
+            out["episode_end"][:] = -1
         return out
 
     @staticmethod
@@ -97,29 +110,29 @@ class ReplayBuffer:
     def _open_storage(self) -> int:
         """Prepare the storage directory for this layout; returns the steps its files can hold."""
         self.storage.mkdir(parents=True, exist_ok=True)
-        layout = {k: [list(shape), dtype.str] for k, (shape, dtype) in self.layout().items() if k not in MUTABLE}
+        layout = {k: [list(self.layout[k][0]), self.layout[k][1].str] for k in self.appended}
         meta = self.storage / "layout.json"
         if meta.exists() and json.loads(meta.read_text()) != layout:
             raise ValueError(f"replay storage {self.storage} holds steps of another layout ({meta}); it belongs to "
                              "another environment: use another run directory")
         if not meta.exists():
-            tmp = meta.with_suffix(".tmp")
-            tmp.write_text(json.dumps(layout, indent=1))
-            os.replace(tmp, meta)
-        rows = []
-        for k, (shape, dtype) in self.layout().items():
-            if k in MUTABLE:
-                continue
-            path = self._file(k)
-            step_bytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-            rows.append(path.stat().st_size // step_bytes if path.exists() else 0)
-        return min(rows)
+            write_text_atomic(meta, json.dumps(layout, indent=1))
+        return min(self._file(k).stat().st_size // self._step_bytes(k) if self._file(k).exists() else 0
+                   for k in self.appended)
+
+    def _stored_steps(self, directory: Path, field: str, size: int, why: str) -> np.memmap:
+        """The first ``size`` steps of ``field`` in the storage directory ``directory``, read-only."""
+        path = Path(directory) / self.file_name(field)
+        if not path.exists() or path.stat().st_size < size * self._step_bytes(field):
+            raise ValueError(f"replay storage file {path} holds fewer than {why}")
+        shape, dtype = self.layout[field]
+        return np.memmap(path, dtype=dtype, mode="r", shape=(size, *shape))
 
     def _map(self, field: str, capacity: int) -> np.memmap:
         """The field's file, grown to ``capacity`` steps (sparse: the new part costs no writes), mapped."""
-        shape, dtype = self.layout()[field]
+        shape, dtype = self.layout[field]
         path = self._file(field)
-        nbytes = capacity * int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        nbytes = capacity * self._step_bytes(field)
         with open(path, "ab") as f:
             if f.tell() < nbytes:
                 f.truncate(nbytes)
@@ -129,8 +142,8 @@ class ReplayBuffer:
         if self.storage is None:
             new = self._fields(capacity)
         else:
-            new = {k: self._map(k, capacity) for k in self.layout() if k not in MUTABLE}
-            new.update({k: v for k, v in self._fields(capacity).items() if k in MUTABLE})
+            new = {k: self._map(k, capacity) for k in self.appended}
+            new.update(self._fields(capacity, MUTABLE))
         versions = np.full(capacity, -1, np.int64)
         tokens = None
         if hasattr(self, "data"):
@@ -291,14 +304,8 @@ class ReplayBuffer:
             raise ValueError(f"replay storage {source} is missing or holds steps of another layout")
         if self.capacity < size:
             self._alloc(size)
-        for k, (shape, dtype) in self.layout().items():
-            if k in MUTABLE:
-                continue
-            path = source / self.file_name(k)
-            step_bytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-            if not path.exists() or path.stat().st_size < size * step_bytes:
-                raise ValueError(f"replay storage file {path} holds fewer than the {size} steps to copy")
-            self.data[k][:size] = np.memmap(path, dtype=dtype, mode="r", shape=(size, *shape))
+        for k in self.appended:
+            self.data[k][:size] = self._stored_steps(source, k, size, f"the {size} steps to copy")
             self.data[k].flush()
         self._rows_found = max(self._rows_found, size)
 
@@ -330,14 +337,9 @@ class ReplayBuffer:
                 if source is None:
                     raise ValueError("the checkpoint keeps its steps in replay storage files: pass their "
                                      "directory (<run>/replay/rank<r>) as source")
-                for k, (shape, dtype) in self.layout().items():
-                    path = Path(source) / self.file_name(k)
-                    if k not in MUTABLE:
-                        step_bytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-                        if not path.exists() or path.stat().st_size < size * step_bytes:
-                            raise ValueError(f"replay storage file {path} holds fewer than the checkpoint's {size} "
-                                             "steps")
-                        data[k] = torch.from_numpy(np.array(np.memmap(path, dtype, "r", shape=(size, *shape))))
+                for k in self.appended:
+                    steps = self._stored_steps(source, k, size, f"the checkpoint's {size} steps")
+                    data[k] = torch.from_numpy(np.array(steps))
             elif state.get("storage", "memory") == "disk":
                 if self._rows_found < size:
                     raise ValueError(f"replay storage {self.storage} holds {self._rows_found} steps, and the "

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset
 
+from ..checkpointing import atomic_torch_save
 from ..envs.registry import EnvConfig, benchmark_of, env_specs, make_env
 from ..envs.spaces import check_finite
 from ..envs.state import capture_env_state, decode_plain, encode_plain, restore_env_state, state_support
@@ -309,10 +310,7 @@ class ReplayDataModule(pl.LightningDataModule):
         if self.world_size == 1:
             return {**state, **self._local_state()}
         path = self.shard_path()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        torch.save(self._local_state(), tmp)
-        os.replace(tmp, path)
+        atomic_torch_save(self._local_state(), path)
         # A kill between this write and the checkpoint's leaves the previous checkpoint
         # naming the previous shard, which is kept: older ones go.
         for old in sorted(path.parent.glob(f"rank{self.rank}-epoch*.pt"))[:-self.SHARDS_KEPT]:
@@ -346,15 +344,33 @@ class ReplayDataModule(pl.LightningDataModule):
         rank_zero_warn(f"resuming a checkpoint of another run directory: copied its {size} replay steps from "
                        f"{source} to {self.buffer.storage}")
 
+    def _local_of(self, state: dict, root: Path, rank: int) -> dict:
+        """Rank ``rank``'s part of a saved state: the state itself (one process), or its shard,
+        named relative to the run directory ``root`` (several processes)."""
+        if "shards" not in state:
+            return state
+        saved = Path(state["shards"][rank])
+        # older checkpoints stored absolute paths: use the file name
+        path = root / (saved if not saved.is_absolute() else Path("replay") / saved.name)
+        if not path.exists():
+            raise FileNotFoundError(f"replay-buffer shard {path} of rank {rank} is missing; it is written next "
+                                    "to the checkpoint at every save and is needed to resume")
+        return torch.load(path, weights_only=True)
+
+    def _restore_counters(self, state: dict, local: dict) -> None:
+        self.env_steps = int(state["env_steps"])
+        # checkpoints from before this counter: the epoch after the saved one
+        self.planned_epochs = int(state.get("planned_epochs", self._saved_epoch_fallback()))
+        self.local_env_steps = int(local.get("local_env_steps", self.env_steps))
+        self.episodes = int(local["episodes"])
+
     def inspect_state(self, state: dict, run_dir: str | os.PathLike) -> None:
         """Load a checkpoint's DataModule state outside training (notebooks, ``visualize.load_run``):
         the buffer in memory, its steps read from ``run_dir``'s replay files, which stay untouched."""
         self.setup()
         run_dir = Path(run_dir)
-        local = torch.load(run_dir / state["shards"][0], weights_only=True) if "shards" in state else state
-        self.env_steps = int(state["env_steps"])
-        self.planned_epochs = int(state.get("planned_epochs", 0))
-        self.episodes = int(local["episodes"])
+        local = self._local_of(state, run_dir, 0)
+        self._restore_counters(state, local)
         self.buffer.load_state_dict(local["buffer"], source=run_dir / "replay" / "rank0")
 
     def load_state_dict(self, state: dict) -> None:
@@ -365,20 +381,9 @@ class ReplayDataModule(pl.LightningDataModule):
                 f"this checkpoint was written by {saved_world} process(es), each with its own replay-buffer shard; "
                 f"resume it with the same number of processes (--trainer.devices x --trainer.num_nodes = {saved_world}), "
                 f"not {self.world_size}")
-        if "shards" in state:
-            saved = Path(state["shards"][self.rank])
-            # the checkpoint's own run directory (older checkpoints stored absolute paths: use the file name)
-            path = self._saved_run_root() / (saved if not saved.is_absolute() else Path("replay") / saved.name)
-            if not path.exists():
-                raise FileNotFoundError(f"replay-buffer shard {path} of rank {self.rank} is missing; it is written next "
-                                        "to the checkpoint at every save and is needed to resume")
-            local = torch.load(path, weights_only=True)
-        else:
-            local = state
-        self.env_steps = int(state["env_steps"])
-        self.planned_epochs = int(state.get("planned_epochs", self._saved_epoch_fallback()))
-        self.local_env_steps = int(local.get("local_env_steps", self.env_steps))
-        self.episodes = int(local["episodes"])
+        # the checkpoint's own run directory holds its shards
+        local = self._local_of(state, self._saved_run_root(), self.rank)
+        self._restore_counters(state, local)
         if not self._fitting():  # test / validate: the agent's weights and counters, not its replay steps
             return
         self._adopt_storage(local)

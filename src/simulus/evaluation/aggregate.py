@@ -449,22 +449,12 @@ def _colors(names: Sequence[str], colors: Mapping[str, object] | None = None) ->
 
 
 def _save(fig, path: str | os.PathLike[str]) -> Path:
-    """Write the figure as PNG atomically (temporary file, then rename), readable by all (0644 under umask 022)."""
-    import tempfile
-
-    from simulus.evaluation.results import public_file_mode
+    """Write the figure as PNG atomically (:func:`simulus.atomic.atomic_write`), readable by all (0644 under umask 022)."""
+    from simulus.atomic import atomic_write
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, dpi=120, format="png")
-        os.chmod(tmp, public_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "wb") as f:
+        fig.savefig(f, dpi=120, format="png")
     return path
 
 

@@ -48,7 +48,6 @@ import logging
 import math
 import os
 import sys
-import tempfile
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -58,7 +57,8 @@ from typing import Any
 import numpy as np
 
 from simulus.evaluation import aggregate as agg
-from simulus.evaluation.results import ResultError, find_result_files, load_result, public_file_mode
+from simulus.atomic import write_text_atomic
+from simulus.evaluation.results import ResultError, find_result_files, load_result
 from simulus.evaluation.scores import (
     BENCHMARKS,
     NORMALIZATION,
@@ -866,18 +866,6 @@ def build_report(
     )
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", suffix=".tmp", dir=path.parent)
-    os.chmod(tmp, public_file_mode())
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _json_safe(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
@@ -922,10 +910,10 @@ def write_report(report: Report, out_dir: str | os.PathLike[str], figures: bool 
     data = report.to_json()
     data["figures"] = {name: path.name for name, path in written.items()}
     path = out / "report.json"
-    _write_text_atomic(path, json.dumps(_json_safe(data), indent=2) + "\n")
+    write_text_atomic(path, json.dumps(_json_safe(data), indent=2) + "\n")
     written["json"] = path
     path = out / "report.md"
-    _write_text_atomic(path, report.to_markdown([p.name for p in written.values() if p.suffix == ".png"]))
+    write_text_atomic(path, report.to_markdown([p.name for p in written.values() if p.suffix == ".png"]))
     written["markdown"] = path
     return written
 

@@ -31,11 +31,12 @@ import json
 import math
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
+
+from ..atomic import atomic_write
 
 __all__ = [
     "BENCHMARKS",
@@ -183,13 +184,6 @@ def load_result(path: str | os.PathLike[str]) -> dict[str, Any]:
     return validate_result(data, source=path)
 
 
-def public_file_mode() -> int:
-    """0644 under the usual umask 022: what ``open(..., "w")`` would give, not mkstemp's 0600."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
-
-
 def write_result(path: str | os.PathLike[str], **fields: Any) -> Path:
     """Validate ``fields`` as a result and write them to ``path`` atomically.
 
@@ -214,15 +208,11 @@ def write_result(path: str | os.PathLike[str], **fields: Any) -> Path:
     fields.setdefault("format", RESULT_FORMAT)
     fields.setdefault("version", __version__)
     result = validate_result(fields, source=path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".results-", suffix=".json.tmp", dir=path.parent)
-    os.chmod(tmp, public_file_mode())  # mkstemp's 0600 would hide results from other users of the cluster
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            # default=str: a config value JSON cannot encode (a Path, an enum) must
-            # not lose the result of a finished run.
-            json.dump(result, f, indent=2, default=str)
-            f.write("\n")
+    with atomic_write(path) as f:
+        # default=str: a config value JSON cannot encode (a Path, an enum) must
+        # not lose the result of a finished run.
+        json.dump(result, f, indent=2, default=str)
+        f.write("\n")
         if path.exists():  # a newer evaluation of the run: keep the earlier one beside it
             stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(path.stat().st_mtime))
             kept = path.with_name(f"{path.stem}.{stamp}{path.suffix}")
@@ -233,10 +223,6 @@ def write_result(path: str | os.PathLike[str], **fields: Any) -> Path:
                 os.link(path, kept)
             except OSError:  # a filesystem without hard links
                 shutil.copy2(path, kept)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
