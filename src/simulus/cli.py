@@ -25,16 +25,15 @@ import torch
 from lightning.pytorch.callbacks import TQDMProgressBar
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from lightning.pytorch.utilities.exceptions import SIGTERMException
-from jsonargparse import Namespace
+from jsonargparse import Namespace, set_parsing_settings
 from lightning.pytorch.cli import LightningCLI
 
 from .agent import SimulusAgent
 from .checkpointing import RunCheckpoint, resolve_last, verify_checkpoint
 from .data.datamodule import SIGTERM_EXIT, ReplayDataModule
+from .entry import BASE_KEY, DESCRIPTION, LIGHT_COMMANDS, load_config_file, resolve_config
 from .envs.registry import canonical_env_id, env_kind
 from .nn.perceptual import PerceptualWeightsNotFoundError
-from .entry import DESCRIPTION, list_configs, resolve_config, shipped_configs  # noqa: F401 (public here too)
-from jsonargparse import set_parsing_settings
 
 # --help shows each config field's attribute docstring (the string literal under the field)
 set_parsing_settings(docstring_parse_attribute_docstrings=True)
@@ -332,46 +331,6 @@ class SimulusCLI(LightningCLI):
                                  "init_args": {"save_dir": trainer["default_root_dir"], "name": "", "version": ""}}
 
 
-BASE_KEY = "_base_"
-
-
-def _merge(base: dict, override: dict) -> dict:
-    """``override`` on top of ``base``: mappings merge key by key, anything else replaces."""
-    out = dict(base)
-    for key, value in override.items():
-        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-    return out
-
-
-def load_config_file(path, _seen: tuple = ()) -> dict:
-    """Read a YAML config, with its ``_base_`` chain merged in.
-
-    ``_base_: base.yaml`` (or a list of files, merged in order) names configs,
-    relative to this file, that this one extends: its own keys win, mappings merge
-    key by key, lists and other values replace. A YAML error names the file."""
-    import yaml
-
-    path = Path(path).resolve()
-    if path in _seen:
-        raise ValueError(f"config {path}: its {BASE_KEY} chain loops back to itself ({' -> '.join(map(str, _seen))})")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ValueError(f"config {path} is not valid YAML: {err}") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"config {path} must be a mapping of keys (fit's --config), not a {type(data).__name__}")
-    bases = data.pop(BASE_KEY, None)
-    if bases is None:
-        return data
-    merged: dict = {}
-    for base in [bases] if isinstance(bases, str) else list(bases):
-        base_path = Path(base) if Path(base).is_absolute() else path.parent / base
-        if not base_path.is_file():
-            raise FileNotFoundError(f"config {path}: {BASE_KEY} names {base_path}, which does not exist")
-        merged = _merge(merged, load_config_file(base_path, (*_seen, path)))
-    return _merge(merged, data)
-
-
 def expand_config_args(argv: list[str]) -> list[str]:
     """Give LightningCLI the merged text of every ``--config FILE`` that has a ``_base_``
     (jsonargparse takes a YAML string where it takes a config path); others pass as they are."""
@@ -468,7 +427,7 @@ def _sigusr1_stops_like_sigterm() -> None:
 def main(argv: list[str] | None = None) -> None:
     from_command_line = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
-    if not argv or argv[0] in ("-h", "--help", "report", "configs", "sweep", "fetch-weights"):
+    if not argv or argv[0] in LIGHT_COMMANDS:
         from .entry import main as entry_main
 
         entry_main(argv)

@@ -1,6 +1,8 @@
 """The ``simulus`` command: answers ``--help``, ``configs``, ``sweep`` and ``fetch-weights``
 without importing torch or Lightning, and hands ``fit`` / ``validate`` / ``test`` /
-``report`` to the modules that need them.
+``report`` to the modules that need them. Also the config files' own handling, light
+for the same reason (``simulus sweep`` reads configs): shipped configs by name and
+``_base_`` inheritance.
 
     simulus --help | configs | fit | validate | test | report | sweep | fetch-weights
 """
@@ -36,9 +38,6 @@ subcommands:
 
 `simulus SUBCOMMAND --help` describes each; `simulus fit --config NAME --help` lists
 every setting of a config with its help."""
-
-
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 
 def shipped_configs() -> dict[str, Path]:
@@ -78,6 +77,49 @@ def list_configs(argv: list[str]) -> int:
         print(f"{name.ljust(width)}  {first}")
     print(f"\n({len(shipped)} configs in {CONFIG_DIR}; simulus fit --config NAME)")
     return 0
+
+
+BASE_KEY = "_base_"
+
+
+def _merge(base: dict, override: dict) -> dict:
+    """``override`` on top of ``base``: mappings merge key by key, anything else replaces."""
+    out = dict(base)
+    for key, value in override.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def load_config_file(path, _seen: tuple = ()) -> dict:
+    """Read a YAML config, with its ``_base_`` chain merged in.
+
+    ``_base_: base.yaml`` (or a list of files, merged in order) names configs,
+    relative to this file, that this one extends: its own keys win, mappings merge
+    key by key, lists and other values replace. A YAML error names the file."""
+    import yaml
+
+    path = Path(path).resolve()
+    if path in _seen:
+        raise ValueError(f"config {path}: its {BASE_KEY} chain loops back to itself ({' -> '.join(map(str, _seen))})")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ValueError(f"config {path} is not valid YAML: {err}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"config {path} must be a mapping of keys (fit's --config), not a {type(data).__name__}")
+    bases = data.pop(BASE_KEY, None)
+    if bases is None:
+        return data
+    merged: dict = {}
+    for base in [bases] if isinstance(bases, str) else list(bases):
+        base_path = Path(base) if Path(base).is_absolute() else path.parent / base
+        if not base_path.is_file():
+            raise FileNotFoundError(f"config {path}: {BASE_KEY} names {base_path}, which does not exist")
+        merged = _merge(merged, load_config_file(base_path, (*_seen, path)))
+    return _merge(merged, data)
+
+
+LIGHT_COMMANDS = ("-h", "--help", "configs", "sweep", "fetch-weights", "report")  # answered here, not by LightningCLI
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -264,7 +264,7 @@ def config_benchmark(env_id: str) -> str:
 
 
 def _config_hash(path: Path) -> tuple[str, dict]:
-    from .cli import load_config_file
+    from .entry import load_config_file
 
     try:
         data = load_config_file(path)
@@ -281,7 +281,7 @@ def resolve_config(value: str) -> SweepConfig:
     Raises:
         SweepError: If neither names a file, or the file is no valid config.
     """
-    from .cli import resolve_config as resolve_config_path
+    from .entry import resolve_config as resolve_config_path
 
     try:  # a file, or a shipped config's name (the same lookup as simulus fit --config)
         path = Path(resolve_config_path(str(Path(value).expanduser())))
