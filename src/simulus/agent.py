@@ -19,11 +19,12 @@ import numpy as np
 import torch
 from torchmetrics import MeanMetric
 
+from .envs.state import decode_plain, encode_plain
 from .modules.controller import ControllerModule, ImaginationConfig
 from .modules.optim import OptimConfig
 from .modules.tokenizer import TokenizerModule
 from .modules.world_model import WorldModelModule
-from .nn.controller import ControllerConfig
+from .nn.controller import ControllerConfig, ControllerState
 from .nn.factory import build_networks
 from .nn.tokenizers.multimodal import TokenizerConfig
 from .nn.world_model import WorldModelConfig
@@ -92,15 +93,10 @@ class ActingPolicy:
 
     def state_dict(self) -> dict:
         """The generator and the recurrent state (exact resume)."""
-        from .envs.state import encode_plain
-
         cores = None if self.state is None else [(h.cpu(), c.cpu()) for h, c in self.state.cores]
         return {"rng": encode_plain(self.rng), "cores": cores}
 
     def load_state_dict(self, state: dict) -> None:
-        from .envs.state import decode_plain
-        from .nn.controller import ControllerState
-
         self.rng = decode_plain(state["rng"])
         cores = state["cores"]
         device = self.agent.device

@@ -30,8 +30,8 @@ from lightning.pytorch.cli import LightningCLI
 
 from .agent import SimulusAgent
 from .checkpointing import RunCheckpoint, resolve_last, verify_checkpoint
-from .data.datamodule import SIGTERM_EXIT, ReplayDataModule
-from .entry import BASE_KEY, DESCRIPTION, LIGHT_COMMANDS, load_config_file, resolve_config
+from .data.datamodule import ReplayDataModule
+from .entry import BASE_KEY, DESCRIPTION, LIGHT_COMMANDS, SIGTERM_EXIT, load_config_file, resolve_config
 from .envs.registry import canonical_env_id, env_kind
 from .nn.perceptual import PerceptualWeightsNotFoundError
 

@@ -15,6 +15,7 @@ import textwrap
 from pathlib import Path
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+SIGTERM_EXIT = 143  # 128 + SIGTERM: what a scheduler expects of a process it terminated (fit, test, sweep jobs)
 
 DESCRIPTION = ("Simulus: a token-based world-model agent (RetNet world model with parallel observation "
                "prediction, LSTM actor-critic trained in imagination) on PyTorch Lightning. Subcommands: fit "

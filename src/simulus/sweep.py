@@ -52,6 +52,8 @@ from pathlib import Path
 from typing import Any
 
 from .atomic import write_text_atomic
+from .entry import SIGTERM_EXIT
+from .evaluation.results import RESULT_FILENAME
 
 __all__ = [
     "MANIFEST_FILENAME",
@@ -83,7 +85,6 @@ RUN_STATE_FORMAT = "simulus-sweep-run/1"
 FIT_LOG_FILENAME = "fit.log"
 """``simulus fit``'s output, appended to by every attempt, in the run directory."""
 
-RESULT_FILENAME = "results.json"  # simulus.evaluation.results.RESULT_FILENAME (kept import-free here)
 
 LOCK_FILENAME = ".sweep.lock"
 LOCAL_LAUNCHER_LOCK = ".local-launcher.lock"  # held by the `simulus sweep` process that runs local jobs
@@ -92,8 +93,6 @@ SUBMITIT_DIRNAME = "submitit"
 STATES = ("pending", "running", "done", "failed")
 LAUNCHERS = ("local", "slurm")
 
-SIGTERM_EXIT = 143
-"""``simulus fit``'s exit status when a SIGTERM stopped it (``simulus.data.datamodule.SIGTERM_EXIT``)."""
 
 CHILD_COMMAND = "_fit"
 """``python -m simulus.sweep _fit ARGS``: ``simulus fit ARGS`` as a sweep job's child process."""

@@ -16,14 +16,14 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset
 
 from ..checkpointing import atomic_torch_save
+from ..entry import SIGTERM_EXIT
 from ..envs.registry import EnvConfig, benchmark_of, env_specs, make_env
-from ..envs.spaces import check_finite
+from ..envs.spaces import check_step
 from ..envs.state import capture_env_state, decode_plain, encode_plain, restore_env_state, state_support
 from ..rng import capture_rng, restore_rng
 from ..schedule import EpochPlan
 from .buffer import PriorityConfig, ReplayBuffer
 
-SIGTERM_EXIT = 143  # 128 + SIGTERM: what a scheduler expects of a process it terminated
 
 
 class Policy(Protocol):
@@ -60,7 +60,7 @@ class Collector:
 
     def _reset(self, policy: Policy, out: Collected) -> None:
         self._obs, info = self.env.reset(seed=self.seed if self._resets == 0 else None)
-        check_finite(self.env, self._obs, 0.0, 0)
+        check_step(self.env, self._obs, 0.0, 0)
         if "game_return" in info:  # the game ended inside the reset (Atari's soft reset)
             out.games.append((float(info["game_return"]), int(info["game_length"])))
         self._resets += 1
@@ -98,7 +98,7 @@ class Collector:
                 self._reset(policy, out)
             action = policy.act(self._obs)
             next_obs, reward, terminated, truncated, info = self.env.step(action)
-            check_finite(self.env, next_obs, reward, self._length + 1)
+            check_step(self.env, next_obs, reward, self._length + 1)
             self.buffer.add(self._obs, action, float(reward), bool(terminated), bool(truncated))
             self._return += float(info.get("raw_reward", reward))
             self._length += 1

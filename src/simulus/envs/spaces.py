@@ -419,7 +419,7 @@ class ShiftDiscreteActions(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         return self._start + np.int64(action)
 
 
-def check_finite(env, obs: dict, reward, episode_step: int) -> None:
+def check_step(env, obs: dict, reward, episode_step: int) -> None:
     """A NaN or infinite reward or observation value, or an observation that does not
     have its space's keys and shapes, stops collection at once, naming the env, the
     key and the step (it would otherwise crash far away, or train on it)."""

@@ -8,7 +8,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..envs.spaces import check_finite
+from ..envs.spaces import check_step
 
 
 DEFAULT_STEP_CAP = 100_000
@@ -61,14 +61,16 @@ def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_en
             if should_stop is not None and should_stop():  # a SIGTERM: stop now, nothing to save here
                 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-                raise SIGTERMException(143)  # 128 + SIGTERM, as the collector's (data.datamodule.SIGTERM_EXIT)
+                from ..entry import SIGTERM_EXIT
+
+                raise SIGTERMException(SIGTERM_EXIT)
             batch = {k: np.stack([obs[i][k] for i in active]) for k in obs[active[0]]}
             actions = policy.act_batch(batch)
             # the policy's state rows follow ``active``; keep them aligned when envs stop
             still = []
             for row, i in enumerate(active):
                 o, r, term, trunc, info = envs[i].step(actions[row])
-                check_finite(envs[i], o, info.get("raw_reward", r), int(steps[i]) + 1)
+                check_step(envs[i], o, info.get("raw_reward", r), int(steps[i]) + 1)
                 totals[i] += float(info.get("raw_reward", r))
                 steps[i] += 1
                 done = term or trunc or (max_steps is not None and steps[i] >= max_steps)

@@ -171,7 +171,9 @@ def play_episode(agent, source: FrameSource, seed: int, temperature: float, max_
             if should_stop is not None and should_stop():
                 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-                raise SIGTERMException(143)
+                from ..entry import SIGTERM_EXIT
+
+                raise SIGTERMException(SIGTERM_EXIT)
             frames.append(source.frame(env, obs))
             action = policy.act(obs)
             if len(observations) < keep:
