@@ -54,14 +54,11 @@ def measure(storage: str, frames: int, epoch_steps: int, directory: Path) -> dic
     import torch
 
     from simulus.checkpointing import atomic_torch_save
-    from simulus.cli import SimulusCLI
     from simulus.data.buffer import ReplayBuffer
+    from simulus.visualize import build_agent
 
-    cli = SimulusCLI(args=["--config", str(ROOT / "configs" / "atari.yaml"), "--data.env.id", "Breakout",
-                           "--model.tokenizer.image.perceptual_weight", "0", "--trainer.logger", "false"], run=False)
-    agent, dm = cli.model, cli.datamodule
-    dm.setup()
-    agent.build(dm.obs_spec, dm.action_spec)
+    _, agent, dm = build_agent(str(ROOT / "configs" / "atari.yaml"), "--data.env.id", "Breakout",
+                               "--model.tokenizer.image.perceptual_weight", "0")
     optimizers = agent.configure_optimizers()
     for opt in optimizers:  # AdamW state (two moments per parameter), as after training
         for group in opt.param_groups:

@@ -36,18 +36,14 @@ DEFAULT_ENV = {"atari": "Breakout", "dmc": "walker-run", "craftax": "Craftax-Sym
 
 
 def build(config: str, env_id: str | None, extra: list[str]):
-    from simulus.cli import SimulusCLI
+    from simulus.visualize import build_agent
 
-    args = ["--config", config, "--trainer.logger", "false", "--data.replay_storage", "memory"]
+    args = ["--data.replay_storage", "memory"]
     if env_id:
         args += ["--data.env.id", env_id]
     if "atari" in Path(config).stem:
         args += ["--model.tokenizer.image.perceptual_weight", "0"]  # the LPIPS weights may be absent here
-    cli = SimulusCLI(args=args + extra, run=False)
-    agent, dm = cli.model, cli.datamodule
-    dm.setup()
-    agent.build(dm.obs_spec, dm.action_spec)
-    return cli, agent, dm
+    return build_agent(config, *args, *extra)
 
 
 def phase_step(agent, dm, phase: str, batch_size: int, optimizers: dict) -> float:

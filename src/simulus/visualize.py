@@ -14,15 +14,22 @@ import numpy as np
 import torch
 
 
-def load_run(config: str, checkpoint: str, *overrides: str):
-    """The agent and replay DataModule of a checkpoint, ready for inspection:
-    networks and replay buffer restored, in eval mode, on the CPU."""
+def build_agent(config: str, *overrides: str):
+    """``(cli, agent, datamodule)`` of a config without a trainer: the environment set up
+    and the networks built (random weights), for inspection and benchmarks."""
     from .cli import SimulusCLI
 
     cli = SimulusCLI(args=["--config", config, "--trainer.logger", "false", *overrides], run=False)
     agent, dm = cli.model, cli.datamodule
     dm.setup()
     agent.build(dm.obs_spec, dm.action_spec)
+    return cli, agent, dm
+
+
+def load_run(config: str, checkpoint: str, *overrides: str):
+    """The agent and replay DataModule of a checkpoint, ready for inspection:
+    networks and replay buffer restored, in eval mode, on the CPU."""
+    _, agent, dm = build_agent(config, *overrides)
     state = torch.load(checkpoint, map_location="cpu", weights_only=True)  # tensors and plain data only: a checkpoint cannot run code
     agent.load_state_dict(state["state_dict"])
     # the run directory is the checkpoint's (<run>/checkpoints/<file>): its replay steps are read there
