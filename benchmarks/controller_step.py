@@ -91,7 +91,7 @@ def main() -> None:
     def one(bf16: bool) -> float:
         t0 = time.perf_counter()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out, _ = module.compute_loss(batch)
+            out = module.compute_loss(batch)
         opt.zero_grad(set_to_none=True)
         out.loss.backward()
         torch.nn.utils.clip_grad_norm_(nets.controller.parameters(), 3.0)

@@ -47,22 +47,25 @@ def build(config: str, env_id: str | None, extra: list[str]):
 
 
 def phase_step(agent, dm, phase: str, batch_size: int, optimizers: dict) -> float:
-    """Seconds of one training step of ``phase`` (the agent's training_step without Lightning)."""
-    lengths = agent.segment_lengths()
-    batch = dm.sample(phase, batch_size, lengths)
-    module = getattr(agent, phase)
+    """Seconds of one training step of ``phase``: the agent's training_step without Lightning
+    (the phase table's batch, loss, optimiser step and after-step hook)."""
+    from simulus.phases import PHASES
+    from simulus.schedule import PlanStep
+
+    batch = dm.sample(PlanStep(phase, batch_size=batch_size))
+    row, module = PHASES[phase], getattr(agent, phase)
     t0 = time.perf_counter()
-    if phase != "tokenizer" and "image" in dm.obs_spec:
-        batch["obs_tokens"] = {"image": dm.buffer.cached_image_tokens(
+    if row.image_tokens and "image" in dm.obs_spec:
+        batch["obs_tokens"] = {"image": agent.replay.cached_tokens(
             batch["frame_indices"].numpy(), int(agent.tokenizer.version), agent.tokenizer.net.encode_images)}
-    out = module.compute_loss(batch)[0] if phase == "controller" else module.compute_loss(batch)
+    out = module.compute_loss(batch)
     opt = optimizers[phase]
     opt.zero_grad(set_to_none=True)
     out.loss.backward()
     torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], module.optim.grad_clip)
     opt.step()
-    if phase == "world_model":
-        dm.buffer.update_priorities(batch["indices"], out.per_sample_loss)
+    if row.after_step is not None:
+        row.after_step(agent, batch, out)
     return time.perf_counter() - t0
 
 
@@ -88,11 +91,9 @@ def main() -> None:
     print(f"{stem} ({dm.env_cfg.id}): {max_epochs} epochs, {sched.total_env_steps:,} env steps; "
           f"{torch.get_num_threads()} threads")
 
-    from simulus.agent import ActingPolicy
-
-    policy = ActingPolicy(agent, dm.temperature, dm.epsilon, seed=0)
+    agent.connect(dm)  # its replay buffer and acting policy, as in training
     t0 = time.perf_counter()
-    finished = dm.collect(policy, args.collect)
+    finished = dm.collect(args.collect)
     collect_s = (time.perf_counter() - t0) / args.collect
     lengths = [n for _, n in finished.episodes] or [args.collect]
     episode_steps = args.eval_episode_steps or max(100, int(sum(lengths) / len(lengths)))

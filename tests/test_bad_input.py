@@ -15,11 +15,9 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from simulus.cli import SimulusCLI
-from simulus.envs.spaces import UnsupportedSpaceError
+from helpers.tiny import TINY, fit_into
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
+from simulus.envs.spaces import UnsupportedSpaceError
 
 
 # ------------------------------------------------------------------ faulty envs
@@ -62,15 +60,10 @@ ENVS = {
 gym.registry[ENVS["object_box"]].entry_point.observation_space.dtype = np.dtype(object)  # Box refuses it itself
 
 
-def fit(tmp_path, *extra):
-    return SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "run"), *extra])
-
-
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     root = tmp_path_factory.mktemp("finished")
-    SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(root / "run"),
-                     "--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "1"])
+    fit_into(root / "run", "--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "1")
     return root / "run"
 
 
@@ -112,9 +105,9 @@ CLI_CASES = [
 
 
 @pytest.mark.parametrize("case, flags, error, message", CLI_CASES, ids=[c[0] for c in CLI_CASES])
-def test_bad_flags_and_envs_are_named(tmp_path, capsys, case, flags, error, message):
+def test_bad_flags_and_envs_are_named(fit_tiny, capsys, case, flags, error, message):
     with pytest.raises(error) as info:
-        fit(tmp_path, "--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "1", *flags)
+        fit_tiny("--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "1", *flags)
     text = str(info.value) + capsys.readouterr().err
     import re
 

@@ -55,7 +55,7 @@ def test_spec5_prioritized_frequencies_match_the_mixture():
     for t in range(n):
         buf.add({"vector": np.zeros(2, np.float32)}, 0, 0.0, False, False)
     losses = np.linspace(0, 4, n)
-    buf.update_priorities(np.arange(n), losses)
+    buf.write_priorities(np.arange(n), losses)
     counts = np.zeros(n)
     for _ in range(draws):
         np.add.at(counts, buf.sample_starts(batch), 1)
@@ -72,7 +72,7 @@ def test_spec5_uniform_when_prioritization_is_off():
     buf = ReplayBuffer(SPEC, ActionSpec("discrete", 2), PriorityConfig(False), capacity=100, seed=2)
     for t in range(100):
         buf.add({"vector": np.zeros(2, np.float32)}, 0, 0.0, False, False)
-    buf.update_priorities(np.arange(50), np.full(50, 100.0))
+    buf.write_priorities(np.arange(50), np.full(50, 100.0))
     counts = np.bincount(np.concatenate([buf.sample_starts(10) for _ in range(2000)]), minlength=100)
     assert abs(counts[:50].sum() - counts[50:].sum()) < 0.1 * counts.sum()
 
@@ -82,7 +82,7 @@ def test_spec5_priority_update_touches_only_the_sampled_indices():
     before = buf.data["priority"][: len(buf)].copy()
     batch = buf.sample_segments(4, 3)
     idx = batch["indices"].numpy()
-    buf.update_priorities(batch["indices"], torch.arange(4, dtype=torch.float32) + 0.5)
+    buf.write_priorities(batch["indices"], torch.arange(4, dtype=torch.float32) + 0.5)
     after = buf.data["priority"][: len(buf)]
     changed = np.nonzero(after != before)[0]
     assert set(changed) == set(idx)
@@ -96,7 +96,7 @@ def test_spec5_updates_keyed_by_indices_survive_a_prefetched_batch():
     buf = _buffer()
     a = buf.sample_segments(4, 3)
     b = buf.sample_segments(4, 3)  # prefetched before a's update
-    buf.update_priorities(a["indices"], torch.full((4,), 1.0))
+    buf.write_priorities(a["indices"], torch.full((4,), 1.0))
     assert np.all(buf.data["priority"][a["indices"].numpy()] == 1.0)
     untouched = np.setdiff1d(b["indices"].numpy(), a["indices"].numpy())
     assert np.all(buf.data["priority"][untouched] == 10.0)
@@ -134,18 +134,18 @@ def test_image_token_cache_encodes_each_frame_once_per_tokenizer_version():
         return frames[:, 0, 0, :2].long() + offset  # a "tokenizer": 2 tokens per frame
 
     idx = np.array([[1, 2, 2], [3, 1, 9]])
-    tok = buf.cached_image_tokens(idx, 0, encode)
+    tok = buf.cached_tokens(idx, 0, encode)
     assert tok.shape == (2, 3, 2) and tok[..., 0].tolist() == [[1, 2, 2], [3, 1, 9]]
     assert calls == [4]  # unique frames 1, 2, 3, 9
-    buf.cached_image_tokens(np.array([2, 3, 4]), 0, encode)
+    buf.cached_tokens(np.array([2, 3, 4]), 0, encode)
     assert calls == [4, 1]  # only frame 4 is new
     # a tokenizer update makes every cached token stale
-    tok = buf.cached_image_tokens(np.array([2, 3]), 1, lambda f: encode(f, offset=100))
+    tok = buf.cached_tokens(np.array([2, 3]), 1, lambda f: encode(f, offset=100))
     assert calls == [4, 1, 2] and tok[:, 0].tolist() == [102, 103]
     # growing the buffer keeps the cache
     for t in range(10):
         buf.add({"image": np.zeros((4, 4, 3), np.uint8)}, 0, 0.0, False, False)
-    buf.cached_image_tokens(np.array([2, 3]), 1, encode)
+    buf.cached_tokens(np.array([2, 3]), 1, encode)
     assert calls == [4, 1, 2]
 
 

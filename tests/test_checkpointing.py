@@ -10,15 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from helpers.tiny import fit_into, run_tiny
+
 from simulus.checkpointing import TMP_MARK, atomic_torch_save, clean_orphans, resolve_last, verify_checkpoint
-from simulus.cli import SimulusCLI
-
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
-
-
-def fit(run, *extra):
-    return SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(run), *extra])
 
 
 def flip_a_byte(path: Path, where: float = 0.5) -> None:
@@ -30,7 +24,7 @@ def flip_a_byte(path: Path, where: float = 0.5) -> None:
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     run = tmp_path_factory.mktemp("ckpt") / "run"
-    fit(run, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4")
+    fit_into(run, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4")
     return run
 
 
@@ -61,13 +55,12 @@ def test_a_flipped_bit_is_detected(run, tmp_path):
     flip_a_byte(bad)
     assert "CRC" in verify_checkpoint(bad) or "not a complete" in verify_checkpoint(bad)
     with pytest.raises(ValueError, match="corrupt"):
-        SimulusCLI(args=["test", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "t"),
-                         "--ckpt_path", str(bad)])
+        run_tiny("test", tmp_path / "t", "--ckpt_path", str(bad))
 
 
 def test_resume_last_takes_the_newest_intact_checkpoint(tmp_path):
     run = tmp_path / "run"
-    fit(run, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4")
+    fit_into(run, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4")
     checkpoints = run / "checkpoints"
     good = checkpoints / "epoch=1-step=8.ckpt"
     # a newer checkpoint that was cut short, and last.ckpt dangling (a kill between delete and relink)
@@ -78,7 +71,7 @@ def test_resume_last_takes_the_newest_intact_checkpoint(tmp_path):
     with pytest.warns(UserWarning, match="skipped checkpoint .*epoch=2-step=12.ckpt"):
         assert resolve_last(run) == good
     broken.unlink()
-    cli = fit(run, "--trainer.max_epochs", "3", "--model.schedule.collection_epochs", "4", "--ckpt_path", "last")
+    cli = fit_into(run, "--trainer.max_epochs", "3", "--model.schedule.collection_epochs", "4", "--ckpt_path", "last")
     assert cli.datamodule.env_steps == 120  # resumed after epoch 2, not from scratch
     assert (checkpoints / "last.ckpt").resolve().exists()
 
@@ -86,7 +79,7 @@ def test_resume_last_takes_the_newest_intact_checkpoint(tmp_path):
 def test_every_epoch_gets_a_checkpoint_even_without_updates(tmp_path):
     run = tmp_path / "run"
     # nothing trains in epoch 1: collection only
-    fit(run, "--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "4",
+    fit_into(run, "--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "4",
         "--model.schedule.tokenizer.start_after", "1", "--model.schedule.world_model.start_after", "1",
         "--model.schedule.controller.start_after", "1")
     assert (run / "checkpoints" / "epoch=0-step=0.ckpt").exists()
@@ -97,23 +90,20 @@ def test_every_epoch_gets_a_checkpoint_even_without_updates(tmp_path):
 def test_explicit_checkpoint_with_other_flags_says_which_won(run, tmp_path):
     ckpt = run / "checkpoints" / "epoch=1-step=8.ckpt"
     with pytest.warns(UserWarning, match=r"model.imagination.horizon: 2 \(checkpoint: 3\)"):
-        cli = SimulusCLI(args=["validate", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "v"),
-                               "--ckpt_path", str(ckpt), "--model.imagination.horizon", "2"])
+        cli = run_tiny("validate", tmp_path / "v", "--ckpt_path", str(ckpt), "--model.imagination.horizon", "2")
     assert cli.model.imagination.horizon == 2  # the command line won
 
 
 def test_a_checkpoint_of_another_environment_is_refused_naming_both(run, tmp_path):
     ckpt = run / "checkpoints" / "epoch=1-step=8.ckpt"
     with pytest.raises(ValueError, match="written for environment CartPole-v1 .* this run's environment Pendulum-v1"):
-        SimulusCLI(args=["validate", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "v"),
-                         "--ckpt_path", str(ckpt), "--data.env.id", "Pendulum-v1"])
+        run_tiny("validate", tmp_path / "v", "--ckpt_path", str(ckpt), "--data.env.id", "Pendulum-v1")
 
 
 def test_a_checkpoint_of_another_model_size_is_refused_naming_the_tensors(run, tmp_path):
     ckpt = run / "checkpoints" / "epoch=1-step=8.ckpt"
     with pytest.raises(ValueError, match="model of another size .*checkpoint .*this model"):
-        SimulusCLI(args=["validate", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "v"),
-                         "--ckpt_path", str(ckpt), "--model.controller.lstm_dim", "24"])
+        run_tiny("validate", tmp_path / "v", "--ckpt_path", str(ckpt), "--model.controller.lstm_dim", "24")
 
 
 # ------------------------------------------------------------ incremental replay (issue 12)
@@ -130,7 +120,7 @@ def test_resuming_another_runs_checkpoint_copies_its_steps_and_leaves_it_alone(r
     before = source.read_bytes()
     ckpt = run / "checkpoints" / "epoch=1-step=8.ckpt"
     with pytest.warns(UserWarning, match="copied its 80 replay steps"):
-        cli = fit(tmp_path / "other", "--trainer.max_epochs", "3", "--model.schedule.collection_epochs", "4",
+        cli = fit_into(tmp_path / "other", "--trainer.max_epochs", "3", "--model.schedule.collection_epochs", "4",
                   "--ckpt_path", str(ckpt))
     assert cli.datamodule.env_steps == len(cli.datamodule.buffer) == 120
     assert source.read_bytes() == before
@@ -139,17 +129,17 @@ def test_resuming_another_runs_checkpoint_copies_its_steps_and_leaves_it_alone(r
 
 def test_missing_replay_files_are_named_at_resume(tmp_path):
     run = tmp_path / "run"
-    fit(run, "--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "4")
+    fit_into(run, "--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "4")
     import shutil
 
     shutil.rmtree(run / "replay")
     with pytest.raises(ValueError, match="replay storage .* holds 0 steps, and the checkpoint needs 40"):
-        fit(run, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4", "--ckpt_path", "last")
+        fit_into(run, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4", "--ckpt_path", "last")
 
 
 def test_memory_storage_keeps_the_whole_buffer_in_the_checkpoint(tmp_path):
     run = tmp_path / "run"
-    fit(run, "--trainer.max_epochs", "1", "--data.replay_storage", "memory")
+    fit_into(run, "--trainer.max_epochs", "1", "--data.replay_storage", "memory")
     state = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["ReplayDataModule"]["buffer"]
     assert state["storage"] == "memory" and state["data"]["obs/vector"].shape == (40, 4)
     assert not (run / "replay").exists()

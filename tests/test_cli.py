@@ -7,14 +7,6 @@ import torch
 
 from simulus.cli import SimulusCLI
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
-
-
-def fit(tmp_path, *extra, run="run"):
-    args = ["fit", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / run), *extra]
-    return SimulusCLI(args=args)
-
 
 def _assert_all_phases_ran(cli, epochs=2, steps_per_epoch=40):
     agent, dm, trainer = cli.model, cli.datamodule, cli.trainer
@@ -29,10 +21,10 @@ def _assert_all_phases_ran(cli, epochs=2, steps_per_epoch=40):
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1", "simulus/MultiModalSmoke-v0", "Breakout", "walker-run",
                                     "Craftax-Symbolic-v1"])
-def test_fit_runs_all_phases(tmp_path, env_id):
+def test_fit_runs_all_phases(fit_tiny, env_id):
     if env_id.startswith("Craftax"):
         pytest.importorskip("craftax", reason="needs the craftax extra: pip install 'simulus[craftax]'")
-    cli = fit(tmp_path, "--data.env.id", env_id)
+    cli = fit_tiny("--data.env.id", env_id)
     _assert_all_phases_ran(cli)
     if env_id == "Breakout":
         assert cli.model.active_phases == ("tokenizer", "world_model", "controller")
@@ -43,13 +35,13 @@ def test_fit_runs_all_phases(tmp_path, env_id):
         assert cli.datamodule.action_spec.kind == "continuous"
 
 
-def test_resume_continues_buffer_and_counters(tmp_path):
-    first = fit(tmp_path, "--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4")
+def test_resume_continues_buffer_and_counters(tmp_path, fit_tiny):
+    first = fit_tiny("--trainer.max_epochs", "2", "--model.schedule.collection_epochs", "4")
     ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
     assert ckpts == ["epoch=1-step=8.ckpt", "last.ckpt"]  # one checkpoint kept, last.ckpt links to it
     assert len(first.datamodule.buffer) == 80
     saved_obs = first.datamodule.buffer.data["obs/vector"][:80].copy()
-    resumed = fit(tmp_path, "--trainer.max_epochs", "3", "--model.schedule.collection_epochs", "4",
+    resumed = fit_tiny("--trainer.max_epochs", "3", "--model.schedule.collection_epochs", "4",
                   "--ckpt_path", "last")
     dm = resumed.datamodule
     assert resumed.trainer.current_epoch == 3
@@ -60,45 +52,45 @@ def test_resume_continues_buffer_and_counters(tmp_path):
     assert dm.buffer.data["episode_start"][80] == dm.buffer.data["episode_start"][79]
 
 
-def test_unknown_config_key_names_it(tmp_path, capsys):
+def test_unknown_config_key_names_it(fit_tiny, capsys):
     with pytest.raises(SystemExit):
-        fit(tmp_path, "--model.schedule.no_such_key", "3")
+        fit_tiny("--model.schedule.no_such_key", "3")
     assert "no_such_key" in capsys.readouterr().err
 
 
-def test_unknown_environment_names_it(tmp_path):
+def test_unknown_environment_names_it(fit_tiny):
     with pytest.raises(ValueError, match="NoSuchEnv-v9.*pprint_registry"):
-        fit(tmp_path, "--data.env.id", "NoSuchEnv-v9")
+        fit_tiny("--data.env.id", "NoSuchEnv-v9")
 
 
-def test_inconsistent_schedule_fails_before_training(tmp_path):
+def test_inconsistent_schedule_fails_before_training(tmp_path, fit_tiny):
     with pytest.raises(ValueError, match="world_model batch of 500 is larger"):
-        fit(tmp_path, "--model.schedule.world_model.batch_size", "500")
+        fit_tiny("--model.schedule.world_model.batch_size", "500")
     assert not (tmp_path / "run" / "checkpoints" / "last.ckpt").exists()
 
 
-def test_short_run_warns_that_a_phase_never_starts(tmp_path):
+def test_short_run_warns_that_a_phase_never_starts(fit_tiny):
     with pytest.warns(UserWarning, match="controller starts after epoch 5 but training ends at epoch 2"):
-        cli = fit(tmp_path, "--model.schedule.controller.start_after", "5")
+        cli = fit_tiny("--model.schedule.controller.start_after", "5")
     assert cli.trainer.current_epoch == 2 and cli.datamodule.env_steps == 80
 
 
-def test_print_config_reproduces_the_run(tmp_path, capsys):
+def test_print_config_reproduces_the_run(fit_tiny, capsys):
     with pytest.raises(SystemExit):
-        fit(tmp_path, "--print_config")
+        fit_tiny("--print_config")
     out = capsys.readouterr().out
     assert "env_steps_per_epoch: 40" in out and "class_path" not in out.split("model:")[1].split("\n")[0]
 
 
-def test_resume_runs_the_next_epochs_plan(tmp_path):
+def test_resume_runs_the_next_epochs_plan(fit_tiny):
     """A resumed run plans the epoch it runs (issue 12.1): no collection past
     collection_epochs, and a phase that starts in that epoch runs."""
     common = ["--model.schedule.collection_epochs", "2", "--model.schedule.controller.start_after", "2"]
-    first = fit(tmp_path, "--trainer.max_epochs", "2", *common)
+    first = fit_tiny("--trainer.max_epochs", "2", *common)
     assert first.datamodule.env_steps == 80
     assert first.model.active_phases == ("world_model", "controller")  # CartPole: no tokenizer to train
     assert first.trainer.global_step == 2 * 2  # world model only
-    resumed = fit(tmp_path, "--trainer.max_epochs", "3", *common, "--ckpt_path", "last")
+    resumed = fit_tiny("--trainer.max_epochs", "3", *common, "--ckpt_path", "last")
     dm, trainer = resumed.datamodule, resumed.trainer
     assert dm.env_steps == 80 and len(dm.buffer) == 80  # epoch 3 collects nothing
     controller_opt = trainer.optimizers[resumed.model.active_phases.index("controller")]
@@ -113,16 +105,16 @@ def test_resume_runs_the_next_epochs_plan(tmp_path):
     (["--model.world_model.context", "0"], r"context \(0\) must be at least 1"),
     (["--model.imagination.burn_in", "-1"], r"burn_in \(-1\) must be non-negative"),
 ])
-def test_untrainable_model_settings_fail_before_training(tmp_path, flags, message):
+def test_untrainable_model_settings_fail_before_training(tmp_path, fit_tiny, flags, message):
     with pytest.raises(ValueError, match=message):
-        fit(tmp_path, *flags)
+        fit_tiny(*flags)
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
 @pytest.mark.parametrize("flags", [["--trainer.max_epochs", "-1", "--trainer.max_steps", "6"],
                                    ["--trainer.max_epochs", "null", "--trainer.max_steps", "6"]])
-def test_runs_bounded_by_steps_not_epochs_are_accepted(tmp_path, flags):
-    cli = fit(tmp_path, *flags)
+def test_runs_bounded_by_steps_not_epochs_are_accepted(fit_tiny, flags):
+    cli = fit_tiny(*flags)
     assert cli.trainer.global_step == 6
 
 
@@ -158,26 +150,26 @@ def test_fit_help_still_lists_the_settings(capsys):
     assert "--model.imagination IMAGINATION" in out and "--model.imagination.help" in out
 
 
-def test_each_fit_gets_its_own_run_directory_and_last_resumes_the_newest(tmp_path, monkeypatch, caplog):
+def test_each_fit_gets_its_own_run_directory_and_last_resumes_the_newest(tmp_path, monkeypatch, caplog, tiny_config):
     """Issue 14: runs never collide; --ckpt_path last continues the newest run and says which."""
     import logging
 
     monkeypatch.chdir(tmp_path)
     base = tmp_path / "runs" / "gym" / "CartPole-v1" / "seed_0"
-    first = SimulusCLI(args=["fit", "--config", TINY, "--trainer.max_epochs", "1"])
-    second = SimulusCLI(args=["fit", "--config", TINY, "--trainer.max_epochs", "1"])
+    first = SimulusCLI(args=["fit", "--config", tiny_config, "--trainer.max_epochs", "1"])
+    second = SimulusCLI(args=["fit", "--config", tiny_config, "--trainer.max_epochs", "1"])
     assert Path(first.trainer.default_root_dir).resolve() == (base / "version_0").resolve()
     assert Path(second.trainer.default_root_dir).resolve() == (base / "version_1").resolve()
     for run in ("version_0", "version_1"):  # each its own logs and checkpoints
         assert len(list((base / run).glob("events.out.tfevents*"))) == 1
         assert (base / run / "checkpoints" / "last.ckpt").resolve().parent == (base / run / "checkpoints").resolve()
     with caplog.at_level(logging.INFO):
-        resumed = SimulusCLI(args=["fit", "--config", TINY, "--trainer.max_epochs", "2", "--ckpt_path", "last"])
+        resumed = SimulusCLI(args=["fit", "--config", tiny_config, "--trainer.max_epochs", "2", "--ckpt_path", "last"])
     assert Path(resumed.trainer.default_root_dir).resolve() == (base / "version_1").resolve()
     assert resumed.datamodule.env_steps == 80
     assert "continuing the newest run with a checkpoint" in caplog.text and "version_1" in caplog.text
     # test of a run's checkpoint file writes into that run
-    tested = SimulusCLI(args=["test", "--config", TINY, "--ckpt_path",
+    tested = SimulusCLI(args=["test", "--config", tiny_config, "--ckpt_path",
                               str(base / "version_0" / "checkpoints" / "last.ckpt")])
     assert Path(tested.trainer.default_root_dir).resolve() == (base / "version_0").resolve()
     assert sorted(p.name for p in base.iterdir()) == ["version_0", "version_1"]

@@ -4,24 +4,20 @@ subprocess so the pytest process stays clean."""
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
+from helpers.tiny import HELPERS, fit_command, quiet_env
 
 
 def run_fit(run_dir: Path, *extra, devices=2, check=True):
     probe = run_dir / "probe"
-    cmd = [sys.executable, "-m", "simulus.cli", "fit", "--config", TINY, "--trainer.default_root_dir", str(run_dir),
-           "--trainer.accelerator", "cpu", "--trainer.devices", str(devices),
-           "--trainer.callbacks+=ddp_probe.DDPProbe", f"--trainer.callbacks.out_dir={probe}", *extra]
+    cmd = fit_command(run_dir, "--trainer.accelerator", "cpu", "--trainer.devices", str(devices),
+                      "--trainer.callbacks+=ddp_probe.DDPProbe", f"--trainer.callbacks.out_dir={probe}", *extra)
     if devices > 1:
         cmd += ["--trainer.strategy", "ddp"]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "tests" / "helpers"), os.environ.get("PYTHONPATH", "")]),
-           "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    env = quiet_env(PYTHONPATH=os.pathsep.join([str(HELPERS), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     if check and proc.returncode:
         raise AssertionError(f"simulus fit failed ({proc.returncode}):\n{proc.stderr[-3000:]}")

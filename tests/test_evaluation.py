@@ -1,23 +1,20 @@
 """Evaluation: exact episode counts, test-time wrappers, results.json, `simulus test`."""
 
 import json
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
-from simulus.cli import SimulusCLI
-from simulus.evaluation.evaluator import run_episodes
+from helpers.tiny import fit_into, run_tiny
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
+from simulus.evaluation.evaluator import run_episodes
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
-    cli = SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(root / "run")])
+    cli = fit_into(root / "run")
     return cli, root / "run"
 
 
@@ -78,7 +75,7 @@ def test_simulus_test_runs_the_final_evaluation_on_a_checkpoint(trained, tmp_pat
     _, run = trained
     ckpt = run / "checkpoints" / "last.ckpt"
     out = tmp_path / "test_run"
-    cli = SimulusCLI(args=["test", "--config", TINY, "--trainer.default_root_dir", str(out), "--ckpt_path", str(ckpt)])
+    cli = run_tiny("test", out, "--ckpt_path", str(ckpt))
     result = json.loads((out / "results.json").read_text())
     assert len(result["final_returns"]) == 3 and result["env_steps"] == 80
     assert cli.trainer.callback_metrics["test/episodes"] == 3
@@ -88,33 +85,32 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="bad.ckpt is corrupt or not a PyTorch checkpoint"):
-        SimulusCLI(args=["test", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "r"), "--ckpt_path", str(bad)])
+        run_tiny("test", tmp_path / "r", "--ckpt_path", str(bad))
 
 
 def test_simulus_validate_runs_a_short_evaluation(trained, tmp_path):
     _, run = trained
-    cli = SimulusCLI(args=["validate", "--config", TINY, "--trainer.default_root_dir", str(tmp_path),
-                           "--ckpt_path", str(run / "checkpoints" / "last.ckpt")])
+    cli = run_tiny("validate", tmp_path, "--ckpt_path", str(run / "checkpoints" / "last.ckpt"))
     assert "val/mean_return" in cli.trainer.callback_metrics
 
 
 def test_test_without_a_checkpoint_is_refused(tmp_path):
     with pytest.raises(ValueError, match="evaluates a trained agent: pass --ckpt_path"):
-        SimulusCLI(args=["test", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "r")])
+        run_tiny("test", tmp_path / "r")
 
 
 def test_fit_into_a_finished_run_without_resume_is_refused(trained):
     _, run = trained
     before = (run / "results.json").read_bytes()
     with pytest.raises(ValueError, match="already holds a run .*--ckpt_path last"):
-        SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(run)])
+        fit_into(run)
     assert (run / "results.json").read_bytes() == before
 
 
 def test_resuming_a_finished_run_keeps_its_result(trained):
     _, run = trained
     before = (run / "results.json").read_bytes()
-    SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(run), "--ckpt_path", "last"])
+    fit_into(run, "--ckpt_path", "last")
     assert (run / "results.json").read_bytes() == before
     assert not list(run.glob("results.*.json"))
 
@@ -146,12 +142,10 @@ def test_test_episodes_of_an_env_without_time_limit_are_capped(monkeypatch):
             return {"vector": np.zeros(2, np.float32)}, 1.0, False, False, {}
 
     class Policy:
-        class state:  # noqa: N801 - the acting policy's per-env state, here nothing
-            @staticmethod
-            def select(rows):
-                return Policy.state
-
         def reset(self, row=None):
+            pass
+
+        def keep_rows(self, rows):  # the acting policy's per-env state, here nothing
             pass
 
         def act_batch(self, batch):

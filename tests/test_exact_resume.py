@@ -4,8 +4,6 @@ same next losses, returns and weights, bit for bit, as the uninterrupted run (CP
 import pytest
 import torch
 
-from test_cli import fit
-
 COMMON = ["--model.schedule.collection_epochs", "4", "--model.world_model.retnet.dropout", "0.1"]
 
 
@@ -14,10 +12,10 @@ def _epoch_metrics(cli) -> dict:
 
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Breakout", "walker-run"])
-def test_resumed_run_equals_uninterrupted_run(tmp_path, env_id):
-    whole = fit(tmp_path, "--data.env.id", env_id, "--trainer.max_epochs", "4", *COMMON, run="whole")
-    fit(tmp_path, "--data.env.id", env_id, "--trainer.max_epochs", "3", *COMMON, run="split")
-    resumed = fit(tmp_path, "--data.env.id", env_id, "--trainer.max_epochs", "4", *COMMON, "--ckpt_path", "last",
+def test_resumed_run_equals_uninterrupted_run(fit_tiny, env_id):
+    whole = fit_tiny("--data.env.id", env_id, "--trainer.max_epochs", "4", *COMMON, run="whole")
+    fit_tiny("--data.env.id", env_id, "--trainer.max_epochs", "3", *COMMON, run="split")
+    resumed = fit_tiny("--data.env.id", env_id, "--trainer.max_epochs", "4", *COMMON, "--ckpt_path", "last",
                   run="split")
     expected, got = _epoch_metrics(whole), _epoch_metrics(resumed)
     assert {"world_model/loss", "controller/loss", "eval/mean_return"} <= expected.keys()
@@ -46,14 +44,14 @@ class _OpaqueStateEnv(__import__("gymnasium").Env):
         return self.observation_space.sample(), 1.0, False, self.t.n >= 30, {}
 
 
-def test_an_env_that_cannot_be_saved_cuts_the_episode_and_says_so(tmp_path):
+def test_an_env_that_cannot_be_saved_cuts_the_episode_and_says_so(fit_tiny):
     import gymnasium
 
     gymnasium.register("test/OpaqueState-v0", entry_point=_OpaqueStateEnv)
-    fit(tmp_path, "--data.env.id", "test/OpaqueState-v0", "--trainer.max_epochs", "1", *COMMON)
+    fit_tiny("--data.env.id", "test/OpaqueState-v0", "--trainer.max_epochs", "1", *COMMON)
     with pytest.warns(UserWarning, match=r"resume is not exact: the open training episode was cut, because "
                                          r".*_OpaqueStateEnv keeps state that Simulus cannot save"):
-        resumed = fit(tmp_path, "--data.env.id", "test/OpaqueState-v0", "--trainer.max_epochs", "2", *COMMON,
+        resumed = fit_tiny("--data.env.id", "test/OpaqueState-v0", "--trainer.max_epochs", "2", *COMMON,
                       "--ckpt_path", "last")
     buffer = resumed.datamodule.buffer
     assert buffer.data["episode_start"][40] == 40  # a new episode after the cut

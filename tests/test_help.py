@@ -8,9 +8,11 @@ added without a docstring fails here.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import inspect
 import re
+import textwrap
 import typing
 
 import pytest
@@ -22,6 +24,7 @@ from simulus.data.datamodule import ReplayDataModule
 from simulus.envs.registry import EnvConfig
 from simulus.evaluation.callback import EvaluationCallback
 from simulus.evaluation.rliable_callback import RliableCallback
+from simulus.logger import SimulusTensorBoardLogger
 from simulus.modules.controller import ImaginationConfig
 from simulus.nn.controller import ControllerConfig
 from simulus.nn.tokenizers.image import ImageTokenizerConfig
@@ -128,11 +131,14 @@ def test_image_tokenizer_fields_have_descriptions():
     assert not undescribed_fields(parser.format_help(), ImageTokenizerConfig, "model.tokenizer.image")
 
 
+LINKED = {("data", "seed"), ("data", "schedule"), ("data", "segments"), ("model", "specs")}
+
+
 def test_fit_help_describes_the_model_and_data_arguments(capsys):
     options, _ = parse_help(help_text(capsys, "--help"))
     for prefix, cls in (("model", SimulusAgent), ("data", ReplayDataModule)):
         for name in inspect.signature(cls.__init__).parameters:
-            if name in ("self", "seed"):  # data.seed is linked to seed_everything
+            if name == "self" or (prefix, name) in LINKED:  # set by simulus.cli's links, not configured
                 continue
             assert options.get(f"--{prefix}.{name}"), f"--{prefix}.{name} has no description"
 
@@ -144,6 +150,44 @@ def test_callback_arguments_have_descriptions(capsys, callback):
     for name in inspect.signature(callback.__init__).parameters:
         if name != "self":
             assert options.get(f"--trainer.callbacks.{name}"), f"{callback.__name__}({name}) has no description"
+
+
+def attribute_docstring(cls: type, name: str) -> str:
+    """The string literal right under the field ``name`` in the source of ``cls``."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    for stmt, after in zip(body, body[1:]):
+        if (isinstance(stmt, ast.AnnAssign) and stmt.target.id == name and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+            return after.value.value
+    raise AssertionError(f"{cls.__name__}.{name} has no attribute docstring")
+
+
+def _same_text(a: str, b: str) -> bool:
+    """Equal but for whitespace (the help wraps lines, at spaces and after hyphens)."""
+    return re.sub(r"\s+", "", a) == re.sub(r"\s+", "", b)
+
+
+@pytest.mark.parametrize("prefix, cls, name", [
+    ("model.schedule", Schedule, "env_steps_per_epoch"),
+    ("model.world_model", WorldModelConfig, "context"),  # a docstring of two lines
+    ("data.priority", PriorityConfig, "alpha"),
+], ids=lambda v: v if isinstance(v, str) else "")
+def test_fit_help_shows_the_fields_attribute_docstring(capsys, prefix, cls, name):
+    """A field's help is its attribute docstring, word for word (not the class docstring, not a comment)."""
+    options, _ = parse_help(help_text(capsys, f"--{prefix}.help", cls.__name__))
+    doc = attribute_docstring(cls, name)
+    assert _same_text(options[f"--{prefix}.{name}"], doc), (options[f"--{prefix}.{name}"], doc)
+
+
+def test_fit_help_shows_the_args_sections_of_the_data_module_and_the_logger(capsys):
+    """Arguments documented in an ``Args:`` section: the data module's (in ``fit --help``) and
+    the logger's own ``step_axis`` (its docstring must parse as a Google-style one)."""
+    options, _ = parse_help(help_text(capsys, "--help"))
+    assert options["--data.epsilon"] == "probability of a uniformly random action while collecting."
+    path = f"{SimulusTensorBoardLogger.__module__}.{SimulusTensorBoardLogger.__name__}"
+    options, _ = parse_help(help_text(capsys, "--trainer.logger.help", path))
+    assert options["--trainer.logger.step_axis"] == "``env_steps`` (default) or ``lightning`` (Lightning's own step)."
+    assert options["--trainer.logger.save_dir"]  # TensorBoardLogger's own arguments keep their help
 
 
 def test_parse_help_tells_a_bare_option_from_a_described_one():

@@ -6,7 +6,6 @@ and the replay buffer holds exactly the environment steps counted."""
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -15,30 +14,25 @@ from pathlib import Path
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
-KILLER = str(ROOT / "tests" / "helpers" / "killer.py")
+from helpers.tiny import HELPERS, fit_command, quiet_env, tiny_args
+
+KILLER = str(HELPERS / "killer.py")
 STEPS = 40  # env steps per epoch in the tiny config
-COMMON = ["--config", TINY, "--model.schedule.collection_epochs", "4", "--trainer.max_epochs", "4"]
-
-
-def _env():
-    return {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+COMMON = ["--model.schedule.collection_epochs", "4", "--trainer.max_epochs", "4"]
 
 
 def _fit_killed(run: Path, moment: str, n: int, *extra, group: bool = False) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, KILLER, *(["--group"] if group else []), moment, str(n), "--", "fit", *COMMON,
-           "--trainer.default_root_dir", str(run), *extra]
+    cmd = [sys.executable, KILLER, *(["--group"] if group else []), moment, str(n), "--",
+           *tiny_args("fit", run, *COMMON, *extra)]
     # its own session: a group kill takes every DDP rank and nothing else
-    proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600, start_new_session=True)
+    proc = subprocess.run(cmd, env=quiet_env(), capture_output=True, text=True, timeout=600, start_new_session=True)
     assert proc.returncode == -signal.SIGKILL, f"not killed ({proc.returncode}):\n{proc.stderr[-3000:]}"
     return proc
 
 
 def _resume(run: Path, *extra) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "simulus.cli", "fit", *COMMON, "--trainer.default_root_dir", str(run),
-           "--ckpt_path", "last", *extra]
-    proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
+    cmd = fit_command(run, *COMMON, "--ckpt_path", "last", *extra)
+    proc = subprocess.run(cmd, env=quiet_env(), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, f"resume failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
     return proc
 

@@ -4,21 +4,18 @@ observations from any gymnasium env (``data.env.pixels``), and the space guards 
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
 
 from envcheck import assert_recreates, check_quietly
+from helpers.tiny import fit
 
 from simulus.envs.registry import EnvConfig, env_specs, make_env
 from simulus.envs.spaces import (CanonicalObservation, ShiftDiscreteActions, UnsupportedSpaceError,
                                  action_spec_from_space, obs_spec_from_space)
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
 MINIGRID = "MiniGrid-Empty-6x6-v0"
 MINIGRID_DECL = {"image": {"modality": "grid", "vocab": [11, 6, 3]}, "direction": {"modality": "categorical"},
                  "mission": "drop"}
@@ -264,9 +261,7 @@ def test_pixels_keep_state_and_bad_options(pixel_deps):
 # ---------------------------------------------------------------- end to end
 def _fit(tmp_path, *extra):
     """A tiny 2-epoch ``simulus fit`` (configs/tiny.yaml: 40 env steps and 2 steps of each phase per epoch)."""
-    from simulus.cli import SimulusCLI
-
-    cli = SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(tmp_path / "run"), *extra])
+    cli = fit(tmp_path, *extra)
     assert cli.datamodule.env_steps == 80 and len(cli.datamodule.buffer) == 80
     for phase, opt in zip(cli.model.active_phases, cli.trainer.optimizers):
         steps = [int(s["step"]) for s in opt.state.values() if "step" in s]

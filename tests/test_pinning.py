@@ -11,16 +11,14 @@ each fails on its mutation.
 from __future__ import annotations
 
 import copy
-from pathlib import Path
 
 import lightning.pytorch as pl
 import pytest
 import torch
 
-from simulus.cli import SimulusCLI
+from helpers.tiny import TINY
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
+from simulus.cli import SimulusCLI
 
 
 class _PriorityProbe(pl.Callback):
@@ -41,7 +39,7 @@ class _PriorityProbe(pl.Callback):
         wm = agent.world_model
         current = copy.deepcopy(wm.net.state_dict())
         wm.net.load_state_dict(self.weights)
-        priority = agent.datamodule.buffer.data["priority"]
+        priority = trainer.datamodule.buffer.data["priority"]
         indices = self.batch["indices"].cpu().numpy()
         try:
             with torch.no_grad():
@@ -65,9 +63,9 @@ def test_agent_writes_each_samples_loss_to_its_own_index(tmp_path):
     distinct = set()
     original = cli.datamodule.sample
 
-    def sample(phase, batch_size, lengths):
-        out = original(phase, batch_size, lengths)
-        if phase == "world_model":
+    def sample(step):
+        out = original(step)
+        if step.phase == "world_model":
             distinct.add(len(set(out["indices"].tolist())))
         return out
 
@@ -80,7 +78,7 @@ def test_spec7_imagination_context_ends_at_the_controllers_first_observation():
     """From the world model's side: the blocks it observes before the rollout are the
     real steps L-context .. L-2, and its first prediction is made from o_0 = step L-1."""
     from simulus.nn.factory import build_networks
-    from simulus.nn.imagination import imagine
+    from simulus.nn.imagination import TokenWorld, imagine
     from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
 
     obs_spec = ObsSpec((ModalitySpec("categorical", (2,), (7, 7)),))
@@ -96,18 +94,18 @@ def test_spec7_imagination_context_ends_at_the_controllers_first_observation():
     seen = []
     real_observe, real_step = wm.observe, wm.step
 
-    def observe(states, pos, obs_tokens, action_tokens, codebook=None):
+    def observe(state, obs_tokens, action_tokens, codebook=None):
         seen.append(("observe", obs_tokens["categorical"][0, :, 0].tolist()))
-        return real_observe(states, pos, obs_tokens, action_tokens, codebook)
+        return real_observe(state, obs_tokens, action_tokens, codebook)
 
-    def step(states, pos, obs_tokens, action_tokens, codebook=None):
-        seen.append(("step", obs_tokens["categorical"][0, 0].item(), pos))
-        return real_step(states, pos, obs_tokens, action_tokens, codebook)
+    def step(state, obs_tokens, action_tokens, codebook=None, temperature=1.0):
+        seen.append(("step", obs_tokens["categorical"][0, 0].item(), state.position))
+        return real_step(state, obs_tokens, action_tokens, codebook, temperature)
 
     wm.observe, wm.step = observe, step
     with torch.no_grad():
-        imagine(wm, ctrl, obs, act_tok.encode(actions), actions, torch.ones(B, L, dtype=torch.bool), act_tok,
-                horizon=2, context=context)
+        imagine(TokenWorld(wm, act_tok), ctrl, obs, actions, torch.ones(B, L, dtype=torch.bool), horizon=2,
+                context=context)
     # the WM saw real steps L-3 .. L-2 as full blocks, then its first step feeds o_0 = real step L-1
     assert seen[0] == ("observe", [L - context, L - 2])
     assert seen[1] == ("step", L - 1, (context - 1) * wm.layout.tokens_per_block)

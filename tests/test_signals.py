@@ -3,24 +3,20 @@ evaluation, exits 143 (not 0), and leaves an intact checkpoint to resume from.""
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
+from helpers.tiny import fit_command, quiet_env
 
 
 def _start(run: Path, *extra) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "simulus.cli", "fit", "--config", TINY, "--trainer.default_root_dir", str(run), *extra]
-    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(fit_command(run, *extra), env=quiet_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
 
 
 def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 240) -> None:

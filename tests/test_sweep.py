@@ -25,11 +25,11 @@ from types import SimpleNamespace
 
 import pytest
 
+from helpers.tiny import CONFIGS, TINY
+
 from simulus import sweep
 from simulus.sweep import main
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
 TINY_FILE = str(Path(TINY).resolve())  # as the manifest records it
 TASKS = ["CartPole-v1", "Acrobot-v1"]
 KILLED, PREEMPTED = "Acrobot-v1/seed_1", "CartPole-v1/seed_1"
@@ -201,7 +201,7 @@ def test_report_counts_runs_per_task_and_refuses_to_call_a_partial_sweep_complet
 def test_manifest_refuses_another_config_or_other_overrides(campaign):
     path = campaign.dir / sweep.MANIFEST_FILENAME
     before = path.read_bytes()
-    other = run("--config", str(ROOT / "configs" / "quickstart.yaml"), "--tasks", "CartPole-v1", "--seeds", "2",
+    other = run("--config", str(CONFIGS / "quickstart.yaml"), "--tasks", "CartPole-v1", "--seeds", "2",
                 "--out", str(campaign.dir), "--launcher", "local", "--", FAULT_OVERRIDE)
     assert other.rc == 2 and "holds the sweep of another config" in other.err and "nothing was changed" in other.err
     overrides = run("--config", TINY, "--tasks", "CartPole-v1", "--seeds", "2", "--out", str(campaign.dir),

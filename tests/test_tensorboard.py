@@ -2,21 +2,14 @@
 times, learning rates, grad norms before clipping, hp_metric = the final score."""
 
 import json
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 import torch
 
-from simulus.cli import SimulusCLI
+from helpers.tiny import fit_into
+
 from simulus.logger import PhaseTimer, SimulusTensorBoardLogger
-
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
-
-
-def _fit(root, *extra):
-    return SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(root), *extra])
 
 
 def _scalars(run_dir) -> dict[str, list[tuple[int, float]]]:
@@ -28,7 +21,7 @@ def _scalars(run_dir) -> dict[str, list[tuple[int, float]]]:
 
 
 def test_fit_writes_scalars_against_env_steps_with_rates_times_lrs_and_grad_norms(tmp_path):
-    cli = _fit(tmp_path, "--data.env.id", "CartPole-v1")
+    cli = fit_into(tmp_path, "--data.env.id", "CartPole-v1")
     scalars = _scalars(tmp_path)
     # every scalar lies on the env-step axis (40 env steps per epoch), not on Lightning's step
     assert {step for series in scalars.values() for step, _ in series} == {40, 80}
@@ -72,7 +65,7 @@ def test_grad_norm_is_the_total_norm_before_clipping_and_leaves_the_update_alone
         return norm
 
     monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", recording)
-    cli = _fit(tmp_path / "a", "--data.env.id", "CartPole-v1", *clip)
+    cli = fit_into(tmp_path / "a", "--data.env.id", "CartPole-v1", *clip)
     assert len(seen) == 4  # world model x2, then controller x2 (configs/tiny.yaml)
     logged = cli.trainer.callback_metrics
     assert float(logged["world_model/grad_norm"]) == pytest.approx((seen[0] + seen[1]) / 2, rel=1e-5)
@@ -82,7 +75,7 @@ def test_grad_norm_is_the_total_norm_before_clipping_and_leaves_the_update_alone
     from simulus.agent import SimulusAgent
 
     monkeypatch.setattr(SimulusAgent, "_grad_norm", lambda self, opt: torch.zeros(()))
-    plain = _fit(tmp_path / "b", "--data.env.id", "CartPole-v1", *clip)
+    plain = fit_into(tmp_path / "b", "--data.env.id", "CartPole-v1", *clip)
     for (name, x), (_, y) in zip(cli.model.state_dict().items(), plain.model.state_dict().items()):
         torch.testing.assert_close(x, y, rtol=0, atol=0, msg=name)
 

@@ -3,25 +3,20 @@ as files, ``simulus test --video DIR``, no disturbance of training, the ``video`
 
 import logging
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from simulus.cli import SimulusCLI, expand_video_args
+from helpers.tiny import fit_into, run_tiny
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
+from simulus.cli import expand_video_args
+
 VIDEO = "simulus.evaluation.video.VideoCallback"
 BREAKOUT = ["--data.env.id", "Breakout"]
 
 iio = pytest.importorskip("imageio.v3", reason="needs the video extra: pip install 'simulus[video]'")
 pytest.importorskip("imageio_ffmpeg", reason="needs the video extra: pip install 'simulus[video]'")
-
-
-def _fit(root, *extra):
-    return SimulusCLI(args=["fit", "--config", TINY, "--trainer.default_root_dir", str(root), *extra])
 
 
 def _images(run_dir) -> dict:
@@ -40,10 +35,10 @@ def _metrics(cli) -> dict:
 def breakout_runs(tmp_path_factory):
     """Two tiny Breakout runs, one with a video every epoch, one without."""
     root = tmp_path_factory.mktemp("video")
-    with_video = _fit(root / "with", *BREAKOUT, f"--trainer.callbacks+={VIDEO}", "--trainer.callbacks.every_n_epochs=1",
+    with_video = fit_into(root / "with", *BREAKOUT, f"--trainer.callbacks+={VIDEO}", "--trainer.callbacks.every_n_epochs=1",
                       "--trainer.callbacks.max_steps=20", "--trainer.callbacks.imagined_steps=4",
                       f"--trainer.callbacks.dir={root / 'videos'}")
-    without = _fit(root / "without", *BREAKOUT)
+    without = fit_into(root / "without", *BREAKOUT)
     return root, with_video, without
 
 
@@ -86,9 +81,8 @@ def test_simulus_test_video_dir_writes_episode_videos(breakout_runs, tmp_path):
     root, _, _ = breakout_runs
     ckpt = root / "without" / "checkpoints" / "last.ckpt"
     out = tmp_path / "test-videos"
-    SimulusCLI(args=["test", "--config", TINY, *BREAKOUT, "--trainer.default_root_dir", str(tmp_path / "run"),
-                     "--ckpt_path", str(ckpt), "--video", str(out), "--trainer.callbacks.max_steps=15",
-                     "--trainer.callbacks.imagined_steps=3"])
+    run_tiny("test", tmp_path / "run", *BREAKOUT, "--ckpt_path", str(ckpt), "--video", str(out),
+             "--trainer.callbacks.max_steps=15", "--trainer.callbacks.imagined_steps=3")
     assert sorted(p.name for p in out.iterdir()) == ["test_episode.mp4", "test_imagined.mp4"]
     frames = iio.imread(out / "test_episode.mp4", plugin="FFMPEG", index=None)
     assert 2 <= frames.shape[0] <= 16 and frames.shape[1:] == (128, 128, 3)
@@ -99,7 +93,7 @@ def test_simulus_test_video_dir_writes_episode_videos(breakout_runs, tmp_path):
 def test_rendered_frames_and_envs_without_frames(tmp_path, caplog):
     """A vector env's video is its ``render()``; an env that renders nothing is skipped with
     one message, and the run goes on."""
-    cli = _fit(tmp_path / "cartpole", "--trainer.max_epochs", "1", f"--trainer.callbacks+={VIDEO}",
+    cli = fit_into(tmp_path / "cartpole", "--trainer.max_epochs", "1", f"--trainer.callbacks+={VIDEO}",
                "--trainer.callbacks.every_n_epochs=1", "--trainer.callbacks.max_steps=5", "--trainer.callbacks.scale=1",
                "--trainer.callbacks.format=gif", f"--trainer.callbacks.dir={tmp_path / 'v'}")
     assert [p.name for p in (tmp_path / "v").iterdir()] == ["epoch0001_episode.gif"]  # no imagination without images
@@ -108,7 +102,7 @@ def test_rendered_frames_and_envs_without_frames(tmp_path, caplog):
     assert "video/episode" in _images(tmp_path / "cartpole")
     assert cli.trainer.current_epoch == 1
     with caplog.at_level(logging.INFO):
-        cli = _fit(tmp_path / "smoke", "--data.env.id", "simulus/MultiModalSmoke-v0", f"--trainer.callbacks+={VIDEO}",
+        cli = fit_into(tmp_path / "smoke", "--data.env.id", "simulus/MultiModalSmoke-v0", f"--trainer.callbacks+={VIDEO}",
                    "--trainer.callbacks.every_n_epochs=1", f"--trainer.callbacks.dir={tmp_path / 'none'}")
     said = [r.getMessage() for r in caplog.records if "no videos of" in r.getMessage()]
     assert len(said) == 1 and "simulus/MultiModalSmoke-v0" in said[0] and "render_mode" in said[0]

@@ -2,22 +2,18 @@
 TensorBoard's code path), on a tiny Atari run."""
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
-from simulus.cli import SimulusCLI
-from simulus.visualize import frame_grid, load_run, open_loop_rollout, reconstruct
+from helpers.tiny import ROOT, TINY, fit_into
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.yaml")
+from simulus.visualize import frame_grid, load_run, open_loop_rollout, reconstruct
 
 
 def test_checkpoint_reconstructions_and_open_loop_rollout(tmp_path):
-    SimulusCLI(args=["fit", "--config", TINY, "--data.env.id", "Breakout", "--trainer.default_root_dir", str(tmp_path),
-                     "--trainer.callbacks+=simulus.visualize.ImageLoggingCallback",
-                     "--trainer.callbacks.every_n_epochs=1", "--trainer.callbacks.rollout_steps=3"])
+    fit_into(tmp_path, "--data.env.id", "Breakout", "--trainer.callbacks+=simulus.visualize.ImageLoggingCallback",
+             "--trainer.callbacks.every_n_epochs=1", "--trainer.callbacks.rollout_steps=3")
     agent, dm = load_run(TINY, str(tmp_path / "checkpoints" / "last.ckpt"), "--data.env.id", "Breakout")
     assert len(dm.buffer) == 80 and not agent.training
     frames = dm.buffer.sample_frames(3)["image"]
@@ -62,8 +58,7 @@ def test_image_callback_leaves_every_generator_as_it_was(tmp_path):
     from simulus.rng import capture_rng
     from simulus.visualize import ImageLoggingCallback
 
-    SimulusCLI(args=["fit", "--config", TINY, "--data.env.id", "Breakout", "--trainer.default_root_dir", str(tmp_path),
-                     "--trainer.max_epochs", "1"])
+    fit_into(tmp_path, "--data.env.id", "Breakout", "--trainer.max_epochs", "1")
     agent, dm = load_run(TINY, str(tmp_path / "checkpoints" / "last.ckpt"), "--data.env.id", "Breakout")
     images = []
     experiment = SimpleNamespace(add_image=lambda tag, image, step: images.append((tag, tuple(image.shape), step)))
@@ -98,5 +93,5 @@ def test_load_run_refuses_a_checkpoint_that_would_run_code(tmp_path):
     bad = tmp_path / "evil.ckpt"
     torch.save({"state_dict": {}, "x": Payload()}, bad, pickle_protocol=pickle.HIGHEST_PROTOCOL)
     with pytest.raises(pickle.UnpicklingError):
-        load_run(str(ROOT / "configs" / "tiny.yaml"), str(bad))
+        load_run(TINY, str(bad))
     assert not marker.exists()

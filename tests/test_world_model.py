@@ -5,7 +5,7 @@ import torch
 
 from simulus.nn.controller import ControllerConfig
 from simulus.nn.factory import build_networks
-from simulus.nn.imagination import imagine
+from simulus.nn.imagination import TokenWorld, imagine
 from simulus.nn.retnet import RetNetConfig
 from simulus.nn.world_model import WorldModelConfig
 from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
@@ -109,7 +109,7 @@ def test_spec7_imagination_shapes_and_context_alignment(action):
     b, L, H = 3, 6, 4
     tokens, act_tok, acts = _batch(nets, b=b, T=L)
     mask = torch.ones(b, L)
-    ro = imagine(nets.world_model, nets.controller, tokens, act_tok, acts, mask, nets.action_tokenizer, H, 2)
+    ro = imagine(TokenWorld(nets.world_model, nets.action_tokenizer), nets.controller, tokens, acts, mask, H, 2)
     assert ro.extrinsic.shape == (b, H) and ro.intrinsic.shape == (b, H) and ro.value_logits.shape[:2] == (b, H + 1)
     assert torch.all(ro.intrinsic >= 0)
     # The rollout's first observation is the last real step: the one the WM context ends with.
@@ -127,7 +127,7 @@ def test_spec7_imagination_rejects_padded_context():
     mask = torch.ones(2, 4)
     mask[0, 2] = 0
     with pytest.raises(ValueError, match="context"):
-        imagine(nets.world_model, nets.controller, tokens, act_tok, acts, mask, nets.action_tokenizer, 3, 2)
+        imagine(TokenWorld(nets.world_model, nets.action_tokenizer), nets.controller, tokens, acts, mask, 3, 2)
 
 
 def test_spec7_burn_in_feeds_actions():

@@ -1,13 +1,11 @@
 """SimulusAgent: the LightningModule that owns the tokenizer, world-model and
-controller modules and runs the phase schedule (ARCHITECTURE.md).
+controller modules and runs the epoch's plan (ARCHITECTURE.md).
 
-One Lightning epoch is one Simulus epoch:
-
-the ReplayDataModule asks :meth:`SimulusAgent.epoch_plan` (the schedule) what
-the epoch does and yields it as phase tags, in order: ``collect`` (the epoch's
-real steps with the current policy), then tokenizer, world-model and controller
-batches. :meth:`training_step` runs each on its module, with manual
-optimisation: one optimiser per module.
+One Lightning epoch is one Simulus epoch. The ReplayDataModule yields the steps of
+the schedule's plan (:meth:`simulus.schedule.Schedule.plan`) in order and draws each
+step's batch (``collect``: the epoch's real steps with the acting policy); the phase
+table (:data:`simulus.phases.PHASES`) says how. :meth:`SimulusAgent.training_step`
+runs each step on its module, with manual optimisation: one optimiser per module.
 """
 
 from __future__ import annotations
@@ -24,11 +22,15 @@ from .modules.controller import ControllerModule, ImaginationConfig
 from .modules.optim import OptimConfig
 from .modules.tokenizer import TokenizerModule
 from .modules.world_model import WorldModelModule
-from .nn.controller import ControllerConfig, ControllerState
+from .nn.controller import Controller, ControllerConfig, ControllerState
 from .nn.factory import build_networks
-from .nn.tokenizers.multimodal import TokenizerConfig
+from .nn.tokenizers.multimodal import MultiModalTokenizer, TokenizerConfig
 from .nn.world_model import WorldModelConfig
-from .schedule import EpochPlan, Schedule
+from .logger import PhaseTimer
+from .nn.outputs import StepOutput
+from .phases import PHASES, TRAINING_PHASES, Replay
+from .schedule import Schedule, SegmentLengths, segment_lengths
+from .spec import ActionSpec, ObsSpec
 
 
 @dataclass
@@ -44,40 +46,49 @@ class OptimizersConfig:
 
 
 class ActingPolicy:
-    """The controller acting in ``n`` real environments at once: tokens in, actions out.
+    """The controller acting in ``n`` real environments at once: observations in,
+    actions out, built from the tokenizer and the controller alone.
 
     Keeps one LSTM state per environment (observation step, then the chosen action
     fed back as its own step, as in burn-in and imagination). With probability
     ``epsilon`` an environment gets a uniformly random action instead."""
 
-    def __init__(self, agent: "SimulusAgent", temperature: float = 1.0, epsilon: float = 0.0, seed: int = 0):
-        self.agent = agent
+    def __init__(self, tokenizer: MultiModalTokenizer, controller: Controller, temperature: float = 1.0,
+                 epsilon: float = 0.0, seed: int = 0):
+        self.tokenizer = tokenizer
+        self.controller = controller
         self.temperature = temperature
         self.epsilon = epsilon
         self.rng = np.random.default_rng(seed)
-        self.state = None
+        self.state: ControllerState | None = None
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.controller.parameters()).device
 
     def reset(self, index: int | None = None) -> None:
         """Forget the state of environment ``index`` (all environments when None)."""
         if index is None or self.state is None:
             self.state = None
             return
-        keep = torch.ones(self.state.cores[0][0].shape[0], device=self.agent.device)
+        keep = torch.ones(self.state.cores[0][0].shape[0], device=self.device)
         keep[index] = 0
         self.state = self.state.masked(keep)
 
+    def keep_rows(self, rows) -> None:
+        """Keep the states of environments ``rows`` only, in that order (the others stopped)."""
+        if self.state is not None:
+            self.state = self.state.select(np.asarray(rows))
+
     @torch.no_grad()
     def act_batch(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        agent = self.agent
-        ctrl = agent.controller.net
-        device = agent.device
+        ctrl = self.controller
+        device = self.device
         batch = {k: torch.as_tensor(np.asarray(v), device=device) for k, v in obs.items()}
         n = next(iter(batch.values())).shape[0]
         if self.state is None:
             self.state = ctrl.initial_state(n, device)
-        tokens = agent.tokenizer.net.encode(batch)
-        codebook = agent.tokenizer.net.codebook()
-        self.state = ctrl.observe(self.state, tokens, codebook)
+        self.state = ctrl.observe(self.state, self.tokenizer.encode(batch), self.tokenizer.codebook())
         index = ctrl.distribution(ctrl.policy_logits(self.state), self.temperature).sample()
         if self.epsilon:
             explore = torch.as_tensor(self.rng.random(n) < self.epsilon, device=device)
@@ -99,18 +110,19 @@ class ActingPolicy:
     def load_state_dict(self, state: dict) -> None:
         self.rng = decode_plain(state["rng"])
         cores = state["cores"]
-        device = self.agent.device
+        device = self.device
         self.state = None if cores is None else ControllerState([(h.to(device), c.to(device)) for h, c in cores])
 
     def act(self, obs: dict[str, np.ndarray]):
         """One environment: an observation without batch dimension -> one action."""
         action = self.act_batch({k: np.asarray(v)[None] for k, v in obs.items()})[0]
-        return action if self.agent.controller.net.continuous else int(action)
+        return action if self.controller.continuous else int(action)
 
 
 class SimulusAgent(pl.LightningModule):
-    """The whole agent. Networks are built in :meth:`setup`, from the
-    environment's observation and action specs (the DataModule's).
+    """The whole agent: the tokenizer, world-model and controller modules, built in
+    ``__init__`` from the environment's observation and action specs (``simulus fit``
+    links them from the DataModule, :meth:`ReplayDataModule.env_specs`).
 
     Args:
       schedule: the epoch loop: collection, then tokenizer, world-model and controller
@@ -121,17 +133,18 @@ class SimulusAgent(pl.LightningModule):
       imagination: the rollouts in the world model that train the controller (SPEC 7).
       optim: AdamW settings per module (SPEC 1).
       variant: the name of this configuration in reports (ablations set their own).
+      specs: the environment's ``(ObsSpec, ActionSpec)``, linked from the DataModule, not configured.
     """
 
-    PHASES = ("tokenizer", "world_model", "controller")
+    PHASES = TRAINING_PHASES
 
     def __init__(self, schedule: Schedule | None = None, tokenizer: TokenizerConfig | None = None,
                  world_model: WorldModelConfig | None = None, controller: ControllerConfig | None = None,
                  imagination: ImaginationConfig | None = None, optim: OptimizersConfig | None = None,
-                 variant: str = "Simulus (this repo)"):
+                 variant: str = "Simulus (this repo)", specs: tuple | None = None):
         """``variant`` names this configuration in reports (ablations set their own)."""
         super().__init__()
-        self.save_hyperparameters()
+        self.save_hyperparameters(ignore=["specs"])
         self.schedule = schedule or Schedule()
         self.tokenizer_cfg = tokenizer or TokenizerConfig()
         self.world_model_cfg = world_model or WorldModelConfig()
@@ -141,43 +154,27 @@ class SimulusAgent(pl.LightningModule):
         self.variant = variant
         self.automatic_optimization = False
         self.current_phase = "setup"
-        self._built = False
         # episode statistics of the collected steps, reduced over all ranks when logged
         self.episode_return = MeanMetric()
         self.episode_length = MeanMetric()
         self.game_return = MeanMetric()
         self.game_length = MeanMetric()
-
-    # ------------------------------------------------------------------ build
-    @property
-    def datamodule(self):
-        dm = getattr(self.trainer, "datamodule", None)
-        if dm is None:
-            raise RuntimeError("SimulusAgent needs a ReplayDataModule (trainer.fit(agent, datamodule=...))")
-        return dm
-
-    def build(self, obs_spec, action_spec) -> None:
-        """Create the networks and their modules for these specs (idempotent)."""
-        if self._built:
-            return
-        nets = build_networks(obs_spec, action_spec, self.tokenizer_cfg, self.world_model_cfg, self.controller_cfg)
+        self.validate_settings()
+        if specs is None:
+            raise ValueError("SimulusAgent needs the environment's (obs_spec, action_spec): `simulus fit` links them "
+                             "from the DataModule (ReplayDataModule.env_specs()); pass specs= when building it by hand")
+        self.obs_spec, self.action_spec = specs
+        nets = build_networks(self.obs_spec, self.action_spec, self.tokenizer_cfg, self.world_model_cfg,
+                              self.controller_cfg)
         self.action_tokenizer = nets.action_tokenizer
         self.tokenizer = TokenizerModule(nets.tokenizer, self.optim_cfg.tokenizer)
         self.world_model = WorldModelModule(nets.world_model, self.optim_cfg.world_model, nets.tokenizer,
                                             nets.action_tokenizer)
         self.controller = ControllerModule(nets.controller, self.optim_cfg.controller, self.imagination,
-                                           nets.tokenizer, nets.world_model, nets.action_tokenizer)
-        if self._trainer is not None:  # the child modules were created after the trainer was attached
-            self.trainer = self._trainer
-        self._built = True
-
-    def setup(self, stage: str) -> None:
-        dm = self.datamodule
-        dm.setup(stage)
-        self.build(dm.obs_spec, dm.action_spec)
-        if stage == "fit":
-            self.schedule.validate(self.trainer.max_epochs, self.tokenizer.net.trainable)
-            self.validate_settings()
+                                           nets.tokenizer, nets.world_model, nets.action_tokenizer,
+                                           gather=self._gather_returns)
+        self.replay: Replay | None = None  # the DataModule's buffer (setup)
+        self.acting: ActingPolicy | None = None  # the policy that collects (setup)
 
     def validate_settings(self) -> None:
         """Raise ValueError before training for model settings that cannot train."""
@@ -195,18 +192,37 @@ class SimulusAgent(pl.LightningModule):
         if problems:
             raise ValueError("inconsistent model settings: " + "; ".join(problems))
 
+    def setup(self, stage: str) -> None:
+        """Connect to the DataModule (Lightning has set it up): the replay buffer's narrow
+        API for the phase hooks, and the acting policy that collects."""
+        dm = self.trainer.datamodule
+        if dm is None:
+            raise RuntimeError("SimulusAgent needs a ReplayDataModule (trainer.fit(agent, datamodule=...))")
+        if stage == "fit":
+            self.schedule.validate(self.trainer.max_epochs, self.tokenizer.net.trainable)
+        self.connect(dm)
+
+    def connect(self, dm) -> None:
+        """Use ``dm``'s replay buffer (a set-up ReplayDataModule) and collect with this
+        agent's acting policy there (``setup`` does this; so can tools without a trainer)."""
+        self.replay = dm.buffer
+        self.acting = self.policy(dm.temperature, dm.epsilon, seed=dm.seed + dm.rank)
+        dm.attach_policy(self.acting)
+
     # ------------------------------------------------------------ checkpoints
+    def _spec_record(self) -> dict:
+        env_id = getattr(getattr(self.trainer, "datamodule", None), "env_cfg", None)
+        return {"env_id": getattr(env_id, "id", "?"), "obs_spec": repr(self.obs_spec),
+                "action_spec": repr(self.action_spec)}
+
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        dm = self.datamodule
-        checkpoint["simulus"] = {"env_id": dm.env_cfg.id, "obs_spec": repr(dm.obs_spec),
-                                 "action_spec": repr(dm.action_spec)}
+        checkpoint["simulus"] = self._spec_record()
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         """A checkpoint of another environment or model size is refused, naming both sides."""
-        dm = self.datamodule
         saved = checkpoint.get("simulus")
         if saved is not None:
-            mine = {"env_id": dm.env_cfg.id, "obs_spec": repr(dm.obs_spec), "action_spec": repr(dm.action_spec)}
+            mine = self._spec_record()
             for key in ("obs_spec", "action_spec"):
                 if saved[key] != mine[key]:
                     raise ValueError(f"this checkpoint was written for environment {saved['env_id']} with "
@@ -228,28 +244,51 @@ class SimulusAgent(pl.LightningModule):
     def configure_optimizers(self):
         return [getattr(self, p).configure_optimizers() for p in self.active_phases]
 
-    def segment_lengths(self) -> dict[str, int]:
-        ctx = self.world_model_cfg.context
-        return {"world_model": self.world_model_cfg.segment_blocks, "controller": self.imagination.burn_in + ctx,
-                "context": ctx}
+    def segment_lengths(self) -> SegmentLengths:
+        """The segments this model trains on (``simulus fit`` links them to the DataModule)."""
+        return segment_lengths(self.world_model_cfg, self.imagination)
 
-    def policy(self, temperature: float | None = None, epsilon: float | None = None, seed: int = 0) -> ActingPolicy:
-        dm = self.datamodule
-        return ActingPolicy(self, dm.temperature if temperature is None else temperature,
-                            dm.epsilon if epsilon is None else epsilon, seed)
+    def policy(self, temperature: float = 1.0, epsilon: float = 0.0, seed: int = 0) -> ActingPolicy:
+        return ActingPolicy(self.tokenizer.net, self.controller.net, temperature, epsilon, seed)
 
-    # ------------------------------------------------------------ the schedule
-    def epoch_plan(self, epoch: int) -> EpochPlan:
-        """Epoch ``epoch``'s plan (0-based): collect -> tokenizer -> world model ->
-        controller (the schedule's). The DataModule yields it as phase-tagged batches,
-        in order, and :meth:`training_step` runs each on its module."""
-        return self.schedule.plan(epoch, self.tokenizer.net.trainable)
+    def _gather_returns(self, returns: torch.Tensor) -> torch.Tensor:
+        """All ranks' lambda-returns, so the return-percentile scale is the same everywhere."""
+        if self._trainer is None or self.trainer.world_size == 1:
+            return returns
+        return self.all_gather(returns.detach()).flatten(0, 1)
 
-    def collect(self, steps: int) -> None:
-        dm = self.datamodule
-        if not hasattr(self, "_acting"):
-            self._acting = self.policy(seed=dm.seed + dm.rank)
-        finished = dm.collect(self._acting, steps)
+    # ------------------------------------------------------------ the epoch
+    def training_step(self, batch: dict, batch_idx: int) -> None:
+        """One step of the epoch's plan (:data:`simulus.phases.PHASES`): a collection, or
+        one phase's loss, optimiser step and after-step hook."""
+        phase = PHASES[batch["phase"]]
+        self.current_phase = phase.name
+        if batch_idx == 0 or getattr(self, "_phase_timer", None) is None:  # a new epoch: its phase times start at 0
+            self._phase_timer = PhaseTimer()
+        if phase.module is None:  # collect: the DataModule has just run it
+            self._log_collection(batch)
+            self._stage_phase_time(phase.name, batch["steps"])
+            return
+        module = getattr(self, phase.module)
+        if phase.image_tokens and "image" in self.obs_spec:
+            batch["obs_tokens"] = {"image": self.replay.cached_tokens(
+                batch["frame_indices"].cpu().numpy(), int(self.tokenizer.version),
+                lambda frames: self.tokenizer.net.encode_images(frames.to(self.device))).to(self.device)}
+        out = module.compute_loss(batch)
+        opts = self.optimizers()
+        opt = (opts if isinstance(opts, list) else [opts])[self.active_phases.index(phase.name)]
+        opt.zero_grad(set_to_none=True)
+        self.manual_backward(out.loss)
+        grad_norm = self._grad_norm(opt)  # before clipping; reads the gradients only
+        self.clip_gradients(opt, gradient_clip_val=module.optim.grad_clip, gradient_clip_algorithm="norm")
+        opt.step()
+        if phase.after_step is not None:
+            phase.after_step(self, batch, out)
+        self._log_step(phase.name, out, grad_norm, opt)
+        self._stage_phase_time(phase.name, 1)
+
+    def _log_collection(self, batch: dict) -> None:
+        finished = batch["collected"]
         for ret, length in finished.episodes:
             self.episode_return.update(ret)
             self.episode_length.update(length)
@@ -265,42 +304,11 @@ class SimulusAgent(pl.LightningModule):
             self.log("train/game_return", self.game_return, on_step=False, on_epoch=True)
             self.log("train/game_length", self.game_length, on_step=False, on_epoch=True)
         # env_steps is global (all ranks); the buffer size is this rank's shard
-        self.log("env_steps", float(dm.env_steps), on_step=False, on_epoch=True, reduce_fx="max", batch_size=1)
-        self.log("buffer_size", float(len(dm.buffer)), on_step=False, on_epoch=True, reduce_fx="sum", batch_size=1,
-                 sync_dist=True)
+        self.log("env_steps", float(batch["env_steps"]), on_step=False, on_epoch=True, reduce_fx="max", batch_size=1)
+        self.log("buffer_size", float(batch["buffer_size"]), on_step=False, on_epoch=True, reduce_fx="sum",
+                 batch_size=1, sync_dist=True)
 
-    def training_step(self, batch: dict, batch_idx: int) -> None:
-        phase = batch["phase"]
-        self.current_phase = phase
-        if batch_idx == 0 or getattr(self, "_phase_timer", None) is None:  # a new epoch: its phase times start at 0
-            from .logger import PhaseTimer
-
-            self._phase_timer = PhaseTimer()
-        if phase == "collect":
-            self.collect(batch["steps"])
-            self._stage_phase_time(phase, batch["steps"])
-            return
-        module = getattr(self, phase)
-        if phase != "tokenizer" and "image" in self.datamodule.obs_spec and "frame_indices" in batch:
-            batch["obs_tokens"] = {"image": self.datamodule.buffer.cached_image_tokens(
-                batch["frame_indices"].cpu().numpy(), int(self.tokenizer.version),
-                lambda frames: self.tokenizer.net.encode_images(frames.to(self.device))).to(self.device)}
-        if phase == "controller":
-            out, _ = module.compute_loss(batch, critic_only=bool(batch.get("critic_only", False)))
-        else:
-            out = module.compute_loss(batch)
-        opts = self.optimizers()
-        opt = (opts if isinstance(opts, list) else [opts])[self.active_phases.index(phase)]
-        opt.zero_grad(set_to_none=True)
-        self.manual_backward(out.loss)
-        grad_norm = self._grad_norm(opt)  # before clipping; reads the gradients only
-        self.clip_gradients(opt, gradient_clip_val=module.optim.grad_clip, gradient_clip_algorithm="norm")
-        opt.step()
-        if phase == "tokenizer":
-            self.tokenizer.version += 1  # every cached image token is stale now
-        if phase == "world_model":
-            self.datamodule.buffer.update_priorities(batch["indices"], out.per_sample_loss)
-            out.logs["priority_mean"] = torch.as_tensor(self.datamodule.buffer.data["priority"][: len(self.datamodule.buffer)].mean())
+    def _log_step(self, phase: str, out: StepOutput, grad_norm: torch.Tensor, opt) -> None:
         sync = self.trainer.world_size > 1  # epoch means over all ranks, reduced once at epoch end
         self.log(f"{phase}/loss", out.loss.detach(), on_step=False, on_epoch=True, batch_size=1, sync_dist=sync)
         self.log_dict({f"{phase}/{k}": v for k, v in out.logs.items()}, on_step=False, on_epoch=True, batch_size=1,
@@ -308,7 +316,6 @@ class SimulusAgent(pl.LightningModule):
         self.log(f"{phase}/grad_norm", grad_norm, on_step=False, on_epoch=True, batch_size=1, sync_dist=sync)
         self.log(f"{phase}/lr", float(opt.optimizer.param_groups[0]["lr"]), on_step=False, on_epoch=True, batch_size=1,
                  sync_dist=sync)
-        self._stage_phase_time(phase, 1)
 
     def _grad_norm(self, opt) -> torch.Tensor:
         """The total 2-norm of the optimiser's gradients before clipping: what

@@ -51,9 +51,8 @@ class PhaseProgressBar(TQDMProgressBar):
     def on_train_epoch_start(self, trainer, pl_module) -> None:
         super().on_train_epoch_start(trainer, pl_module)
         dm = getattr(trainer, "datamodule", None)
-        if dm is not None and hasattr(pl_module, "epoch_plan"):
-            plan = pl_module.epoch_plan(dm.planned_epochs)
-            self.train_progress_bar.reset(int(bool(plan.collect_steps)) + sum(steps for _, steps, _ in plan.phases))
+        if dm is not None and hasattr(dm, "epoch_plan"):
+            self.train_progress_bar.reset(len(dm.epoch_plan()))
         if trainer.max_epochs and trainer.max_epochs > 0:
             self.train_progress_bar.set_description(f"Epoch {trainer.current_epoch + 1}/{trainer.max_epochs}")
 
@@ -231,6 +230,20 @@ def check_run_dir(subcommand: str | None, root, ckpt_path) -> None:
                              "(--trainer.default_root_dir, or another --seed_everything); nothing was overwritten")
 
 
+def _segments(world_model, imagination) -> dict:
+    """``data.segments`` from the parsed ``model.world_model`` and ``model.imagination``."""
+    from .schedule import segment_lengths
+
+    def fields(group):  # a parsed dataclass group: its values (under init_args when jsonargparse nests them)
+        return getattr(group, "init_args", group)
+
+    return vars(segment_lengths(fields(world_model), fields(imagination)))
+
+
+def _env_specs(datamodule: ReplayDataModule):
+    return datamodule.env_specs()
+
+
 class SimulusCLI(LightningCLI):
     @staticmethod
     def subcommands() -> dict[str, set[str]]:
@@ -257,6 +270,11 @@ class SimulusCLI(LightningCLI):
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.link_arguments("seed_everything", "data.seed")
+        # the DataModule plans the epochs and samples the segments the model trains on ...
+        parser.link_arguments("model.schedule", "data.schedule")
+        parser.link_arguments(("model.world_model", "model.imagination"), "data.segments", compute_fn=_segments)
+        # ... and the model is built for the environment's observation and action specs
+        parser.link_arguments("data", "model.specs", apply_on="instantiate", compute_fn=_env_specs)
 
     def _parse_ckpt_path(self) -> None:
         """LightningCLI would replace the config's and the command line's model settings by
@@ -310,6 +328,17 @@ class SimulusCLI(LightningCLI):
         else:
             # before LightningCLI reads the checkpoint's hyperparameters
             check_checkpoint(cfg.get("ckpt_path"))
+
+    def instantiate_classes(self) -> None:
+        """As LightningCLI's; an error in a linked value (the env specs: an unsupported
+        observation space, an unknown env id) is raised as itself, not wrapped by the link."""
+        try:
+            super().instantiate_classes()
+        except ValueError as err:
+            cause = err.__cause__
+            if cause is not None and str(err).startswith("Call to compute_fn of link"):
+                raise cause from None
+            raise
 
     def before_instantiate_classes(self) -> None:
         """Checks on the run directory (chosen in :meth:`parse_arguments`), the DDP strategy,

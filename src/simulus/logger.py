@@ -73,11 +73,11 @@ class PhaseTimer:
 
 
 class SimulusTensorBoardLogger(TensorBoardLogger):
-    """Lightning's TensorBoardLogger, against env steps (see the module's docstring).
+    """Lightning's TensorBoardLogger, against env steps (see the module's docstring); every
+    other argument as ``lightning.pytorch.loggers.TensorBoardLogger``.
 
     Args:
       step_axis: ``env_steps`` (default) or ``lightning`` (Lightning's own step).
-      Everything else as ``lightning.pytorch.loggers.TensorBoardLogger``.
     """
 
     def __init__(self, *args, step_axis: str = "env_steps", **kwargs):

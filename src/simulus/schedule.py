@@ -10,6 +10,8 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 
+from .phases import TRAINING_PHASES
+
 
 @dataclass
 class PhaseConfig:
@@ -40,21 +42,23 @@ class Schedule:
     critic_warmup_epochs: int = 0
     """The first N controller epochs train the critic only (DMC 5, otherwise 0)."""
 
-    PHASES = ("tokenizer", "world_model", "controller")
+    PHASES = TRAINING_PHASES
 
     def plan(self, epoch: int, tokenizer_trainable: bool = True) -> "EpochPlan":
-        """What epoch ``epoch`` (0-based, as Lightning counts) does."""
+        """What epoch ``epoch`` (0-based, as Lightning counts) does, step by step."""
         n = epoch + 1  # the paper counts epochs from 1
-        collect = self.env_steps_per_epoch if n <= self.collection_epochs else 0
-        phases = []
+        steps = []
+        if n <= self.collection_epochs:
+            steps.append(PlanStep("collect", env_steps=self.env_steps_per_epoch))
+        critic_only = n <= self.controller.start_after + self.critic_warmup_epochs
         for name in self.PHASES:
             cfg: PhaseConfig = getattr(self, name)
             if name == "tokenizer" and not tokenizer_trainable:
                 continue
             if cfg.steps and n > cfg.start_after:
-                phases.append((name, cfg.steps, cfg.batch_size))
-        critic_only = n <= self.controller.start_after + self.critic_warmup_epochs
-        return EpochPlan(epoch, collect, tuple(phases), critic_only)
+                step = PlanStep(name, batch_size=cfg.batch_size, critic_only=critic_only and name == "controller")
+                steps.extend([step] * cfg.steps)
+        return EpochPlan(epoch, tuple(steps))
 
     @property
     def total_env_steps(self) -> int:
@@ -88,8 +92,63 @@ class Schedule:
 
 
 @dataclass(frozen=True)
+class PlanStep:
+    """One step of an epoch: a collection of ``env_steps`` real steps (``phase ==
+    "collect"``), or one update of a training phase on a batch of ``batch_size``."""
+
+    phase: str
+    batch_size: int = 0  # global (all ranks together); training phases only
+    env_steps: int = 0  # global; collect only
+    critic_only: bool = False  # controller: the critic warm-up (DMC), no actor loss
+
+
+@dataclass(frozen=True)
 class EpochPlan:
+    """An epoch as the list of its steps, in order (collect first)."""
+
     epoch: int
-    collect_steps: int
-    phases: tuple[tuple[str, int, int], ...]  # (phase, steps, batch size)
-    critic_only: bool = False
+    steps: tuple[PlanStep, ...]
+
+    def __len__(self) -> int:
+        return len(self.steps)
+
+    @property
+    def collect_steps(self) -> int:
+        """Real environment steps collected this epoch (0 once collection is over)."""
+        return sum(s.env_steps for s in self.steps if s.phase == "collect")
+
+    @property
+    def phases(self) -> tuple[tuple[str, int, int], ...]:
+        """The training phases that run, as ``(phase, updates, batch size)``, in order."""
+        out: list[tuple[str, int, int]] = []
+        for s in self.steps:
+            if s.phase == "collect":
+                continue
+            if out and out[-1][0] == s.phase:
+                out[-1] = (s.phase, out[-1][1] + 1, s.batch_size)
+            else:
+                out.append((s.phase, 1, s.batch_size))
+        return tuple(out)
+
+    @property
+    def critic_only(self) -> bool:
+        return any(s.critic_only for s in self.steps)
+
+
+@dataclass(frozen=True)
+class SegmentLengths:
+    """Steps per sampled segment, from the model's settings (the DataModule samples them)."""
+
+    world_model: int = 10
+    """Blocks per world-model training segment (``model.world_model.segment_blocks``)."""
+    controller: int = 22
+    """Real steps per controller segment: burn-in plus world-model context
+    (``model.imagination.burn_in + model.world_model.context``)."""
+    context: int = 2
+    """World-model context blocks (``model.world_model.context``)."""
+
+
+def segment_lengths(world_model, imagination) -> SegmentLengths:
+    """The segment lengths of a model's settings (``model.world_model``, ``model.imagination``:
+    config objects or the parsed namespaces that ``simulus fit`` links)."""
+    return SegmentLengths(world_model.segment_blocks, imagination.burn_in + world_model.context, world_model.context)

@@ -3,7 +3,10 @@
 Everything below the environment layer (tokenizers, world model, controller)
 sees observations only through these specs, never through gymnasium. An
 observation is a ``dict`` keyed by modality kind, at most one entry per kind,
-always in the order of :data:`MODALITY_ORDER`:
+always in the fixed order of the kinds (:func:`simulus.modalities.modality_order`).
+The kinds are the records of the modality registry (:mod:`simulus.modalities`),
+which also validates each kind's ``ModalitySpec`` and gives its array shape; the
+built-in ones:
 
 ==============  ======================  =================================
 kind            array (one time step)   ``ModalitySpec`` fields
@@ -23,8 +26,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-MODALITY_ORDER: tuple[str, ...] = ("image", "vector", "categorical", "grid")
-ModalityKind = Literal["image", "vector", "categorical", "grid"]
+from .modalities import get_modality, modality_order
+
+MODALITY_ORDER: tuple[str, ...] = modality_order()
+"""The kinds registered when this module was imported (the built-in ones), in order.
+Code reads :func:`simulus.modalities.modality_order`, which sees later registrations."""
+ModalityKind = str  # a kind of the modality registry (simulus.modalities)
 
 
 @dataclass(frozen=True)
@@ -34,25 +41,14 @@ class ModalitySpec:
     vocab: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
-        if self.kind not in MODALITY_ORDER:
-            raise ValueError(f"unknown modality kind {self.kind!r}; expected one of {MODALITY_ORDER}")
-        if self.kind == "image" and (len(self.shape) != 3 or self.shape[2] != 3):
-            raise ValueError(f"image modality needs shape (H, W, 3), got {self.shape}")
-        if self.kind in ("vector", "categorical") and len(self.shape) != 1:
-            raise ValueError(f"{self.kind} modality needs a 1-D shape, got {self.shape}")
-        if self.kind == "categorical" and len(self.vocab) != self.shape[0]:
-            raise ValueError(f"categorical modality needs one vocab size per variable: shape {self.shape}, vocab {self.vocab}")
-        if self.kind == "grid" and (len(self.shape) != 2 or not self.vocab):
-            raise ValueError(f"grid modality needs shape (m, n) and one vocab size per channel, got {self.shape}, {self.vocab}")
+        get_modality(self.kind).check(self)  # an unknown kind: ValueError naming the known ones
         if any(v < 1 for v in self.vocab):
             raise ValueError(f"vocab sizes must be positive, got {self.vocab}")
 
     @property
     def array_shape(self) -> tuple[int, ...]:
         """Shape of one time step's array for this modality."""
-        if self.kind == "grid":
-            return (*self.shape, len(self.vocab))
-        return self.shape
+        return get_modality(self.kind).array_shape(self)
 
 
 @dataclass(frozen=True)
@@ -65,8 +61,8 @@ class ObsSpec:
             raise ValueError("an observation needs at least one modality")
         if len(set(kinds)) != len(kinds):
             raise ValueError(f"at most one modality per kind, got {kinds}")
-        if kinds != sorted(kinds, key=MODALITY_ORDER.index):
-            raise ValueError(f"modalities must follow the order {MODALITY_ORDER}, got {kinds}")
+        if kinds != sorted(kinds, key=lambda kind: get_modality(kind).order):
+            raise ValueError(f"modalities must follow the order {modality_order()}, got {kinds}")
 
     @property
     def kinds(self) -> tuple[str, ...]:

@@ -254,12 +254,13 @@ class SweepConfig:
 
 def config_benchmark(env_id: str) -> str:
     """The benchmark whose task list a config of ``env_id`` sweeps (``gym`` when none)."""
+    from .benchmarks import BENCHMARKS, FALLBACK
     from .evaluation.scores import canonical_task
 
-    for benchmark in ("atari", "dmc", "craftax"):
+    for benchmark in [name for name, b in BENCHMARKS.items() if b.has_tasks]:
         if canonical_task(benchmark, env_id) is not None:
             return benchmark
-    return "gym"
+    return FALLBACK
 
 
 def _config_hash(path: Path) -> tuple[str, dict]:
@@ -304,13 +305,14 @@ def _check_env_id(task: str) -> str:
     """A gymnasium / Atari / DMC / Craftax id that ``simulus fit`` can build, as runs name it."""
     import gymnasium as gym
 
+    from .benchmarks import FALLBACK
     from .envs import registry
 
     try:
         kind = registry.env_kind(task)
     except Exception as err:  # noqa: BLE001 - a maker's import failing names its extra
         raise SweepError(f"task {task!r}: {err}") from None
-    if kind == "gym":
+    if kind == FALLBACK:
         from .envs.smoke import register_smoke_envs
 
         register_smoke_envs()
@@ -334,29 +336,31 @@ def expand_tasks(requested: Sequence[str], config: SweepConfig) -> list[str]:
     Raises:
         SweepError: For an empty list, ``all`` on a config with no task list, or an unknown task.
     """
-    from .evaluation.report import BENCHMARK_TITLES
+    from .benchmarks import BENCHMARKS, benchmark
     from .evaluation.scores import benchmark_tasks, canonical_task
 
+    spec = benchmark(config.benchmark)
     if not requested:
         raise SweepError("--tasks is empty: give 'all' or task names (e.g. --tasks Breakout Pong)")
     if any(t.lower() == "all" for t in requested):
         if len(requested) > 1:
             raise SweepError(f"--tasks all stands alone (got {' '.join(requested)})")
-        if config.benchmark == "gym":
-            raise SweepError(f"--tasks all needs a benchmark config (atari, dmc, craftax): {config.name} trains "
+        if not spec.has_tasks:
+            with_tasks = ", ".join(name for name, b in BENCHMARKS.items() if b.has_tasks)
+            raise SweepError(f"--tasks all needs a benchmark config ({with_tasks}): {config.name} trains "
                              f"{config.env_id}, which belongs to no benchmark with a task list; name the "
                              "environments instead (e.g. --tasks CartPole-v1 Acrobot-v1)")
         return list(benchmark_tasks(config.benchmark))
     tasks: list[str] = []
     for name in requested:
-        if config.benchmark == "gym":
+        if not spec.has_tasks:
             task = _check_env_id(name)
         else:
             task = canonical_task(config.benchmark, name)
             if task is None:
                 known = benchmark_tasks(config.benchmark)
                 raise SweepError(f"unknown {config.benchmark} task {name!r}{_close_matches(name, known)} (the config "
-                                 f"{config.name} trains {BENCHMARK_TITLES[config.benchmark]}, whose tasks are "
+                                 f"{config.name} trains {spec.title}, whose tasks are "
                                  f"{', '.join(known)}; or --tasks all)")
         if task not in tasks:
             tasks.append(task)
@@ -1022,22 +1026,24 @@ def _table(rows: list[list[str]], right: set[int]) -> str:
 
 def status_table(manifest: dict, statuses: Sequence[RunStatus]) -> str:
     """The status table: one row per run, then the counts."""
+    from .benchmarks import benchmark as benchmark_record
     from .evaluation.scores import normalize_score
 
     benchmark = manifest["benchmark"]
-    header = ["run", "state", "env steps", "score"] + (["normalised"] if benchmark != "gym" else []) + \
+    normalised = benchmark_record(benchmark).normalised
+    header = ["run", "state", "env steps", "score"] + (["normalised"] if normalised else []) + \
         ["attempts", "job", "note"]
     rows = [header]
     for s in statuses:
         row = [s.run_id, s.state, "-" if s.env_steps is None else str(s.env_steps),
                "-" if s.score is None else f"{s.score:.2f}"]
-        if benchmark != "gym":
+        if normalised:
             row.append("-" if s.score is None else f"{normalize_score(benchmark, s.task, s.score):.3f}")
         row += [str(s.attempts), str(s.job_id or "-"), s.note]
         rows.append(row)
     counts = {state: sum(s.state == state for s in statuses) for state in STATES}
     summary = f"{len(statuses)} runs: " + ", ".join(f"{counts[s]} {s}" for s in ("done", "running", "pending", "failed"))
-    return _table(rows, right={2, 3, 4} if benchmark == "gym" else {2, 3, 4, 5}) + "\n" + summary
+    return _table(rows, right={2, 3, 4, 5} if normalised else {2, 3, 4}) + "\n" + summary
 
 
 def _header(sweep_dir: Path, manifest: dict) -> str:
@@ -1443,7 +1449,7 @@ def sweep_coverage(manifest: dict, statuses: Sequence[RunStatus]) -> dict[str, A
         else:
             entry["not_done"].append(f"{s.run_id} ({s.state})")
     benchmark = manifest["benchmark"]
-    expected = list(benchmark_tasks(benchmark)) if benchmark != "gym" else []
+    expected = list(benchmark_tasks(benchmark))  # none without a task list (gym)
     missing_tasks = [t for t in expected if t not in per_task]
     done = sum(e["done"] for e in per_task.values())
     runs_complete = done == len(statuses)
@@ -1454,7 +1460,7 @@ def sweep_coverage(manifest: dict, statuses: Sequence[RunStatus]) -> dict[str, A
 
 
 def _coverage_lines(sweep_dir: Path, manifest: dict, coverage: dict) -> list[str]:
-    from .evaluation.report import BENCHMARK_TITLES
+    from .benchmarks import benchmark
 
     rows = [["task", "runs in", "seeds done"]]
     for task, e in coverage["per_task"].items():
@@ -1469,7 +1475,7 @@ def _coverage_lines(sweep_dir: Path, manifest: dict, coverage: dict) -> list[str
                      f"finished runs only and is not the sweep's result: simulus sweep resume {sweep_dir}")
     missing = coverage["benchmark_tasks_missing"]
     if missing:
-        title = BENCHMARK_TITLES[manifest["benchmark"]]
+        title = benchmark(manifest["benchmark"]).title
         lines.append(f"PARTIAL BENCHMARK: the sweep has {len(coverage['per_task'])} of the "
                      f"{len(coverage['per_task']) + len(missing)} {title} tasks (missing: {', '.join(missing[:8])}"
                      f"{' ...' if len(missing) > 8 else ''}): not a complete {title} result")
@@ -1479,7 +1485,8 @@ def _coverage_lines(sweep_dir: Path, manifest: dict, coverage: dict) -> list[str
 
 def cmd_report(args: argparse.Namespace) -> int:
     """``simulus sweep report DIR``: ``simulus report`` over the sweep's runs, with the baselines."""
-    from .evaluation.report import BENCHMARK_TITLES, ReportError, build_report, write_report
+    from .benchmarks import benchmark as benchmark_record
+    from .evaluation.report import ReportError, build_report, write_report
 
     sweep_dir = Path(args.dir).expanduser().absolute()
     manifest = load_manifest(sweep_dir)
@@ -1493,7 +1500,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise SweepError(f"no run of the sweep {sweep_dir} has finished yet ({len(statuses)} runs: simulus sweep "
                          f"status {sweep_dir}); nothing to report")
     benchmark = manifest["benchmark"]
-    baselines = [] if benchmark == "gym" or [b.lower() for b in args.baselines] == ["none"] else list(args.baselines)
+    spec = benchmark_record(benchmark)
+    baselines = [] if spec.baselines is None or [b.lower() for b in args.baselines] == ["none"] else list(args.baselines)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="simulus sweep report: warning: %(message)s", stream=sys.stderr)
     try:
@@ -1505,7 +1513,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     lines = _coverage_lines(sweep_dir, manifest, coverage)
     _add_coverage_to_report(written, sweep_dir, coverage, lines)
     print(_header(sweep_dir, manifest))
-    print(f"{BENCHMARK_TITLES[benchmark]}: {len(report.methods)} method(s)")
+    print(f"{spec.title}: {len(report.methods)} method(s)")
     for name, m in report.methods.items():
         est = m.estimates
         gap = est.get("optimality_gap")

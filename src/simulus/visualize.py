@@ -20,9 +20,8 @@ def build_agent(config: str, *overrides: str):
     from .cli import SimulusCLI
 
     cli = SimulusCLI(args=["--config", config, "--trainer.logger", "false", *overrides], run=False)
-    agent, dm = cli.model, cli.datamodule
+    agent, dm = cli.model, cli.datamodule  # the networks are built for the DataModule's env specs
     dm.setup()
-    agent.build(dm.obs_spec, dm.action_spec)
     return cli, agent, dm
 
 
@@ -53,27 +52,20 @@ def open_loop_rollout(agent, obs: dict[str, torch.Tensor], actions: torch.Tensor
     Returns the decoded observations of steps ``context .. T-1`` (B, T - context, ...):
     the world model sees real observations only in the context and its own
     predictions afterwards."""
-    tokenizer, wm, act_tok = agent.tokenizer.net, agent.world_model.net, agent.action_tokenizer
+    world = agent.world_model.world  # the tokenizers and the world model
+    wm = world.world_model
     was_training = wm.training
     wm.eval()
     try:
         obs = {k: v.to(agent.device) for k, v in obs.items()}
-        actions = actions.to(agent.device)
-        tokens = tokenizer.encode(obs)
-        act_tokens = act_tok.encode(actions)
-        codebook = tokenizer.codebook()
-        T = actions.shape[1]
-        states, pos = None, 0
-        if context > 1:
-            states, pos = wm.observe(None, 0, {k: v[:, : context - 1] for k, v in tokens.items()},
-                                     act_tokens[:, : context - 1], codebook)
-        current = {k: v[:, context - 1] for k, v in tokens.items()}
-        predicted = []
-        for t in range(context - 1, T - 1):
-            states, pos, current, _, _, _ = wm.step(states, pos, current, act_tokens[:, t], codebook)
-            predicted.append(current)
-        stacked = {k: torch.stack([p[k] for p in predicted], 1) for k in tokens}
-        return tokenizer.decode(stacked)
+        tokens = world.encode(obs)
+        act_tokens = world.action_tokens(actions.to(agent.device))
+        T = act_tokens.shape[1]
+        world.reset({k: v[:, : context - 1] for k, v in tokens.items()}, act_tokens[:, : context - 1])
+        first = {k: v[:, context - 1] for k, v in tokens.items()}
+        steps = world.rollout(first, lambda t, _obs: act_tokens[:, context - 1 + t], T - context)
+        predicted = [step.obs_tokens for step in steps]
+        return world.decode({k: torch.stack([p[k] for p in predicted], 1) for k in tokens})
     finally:
         wm.train(was_training)
 

@@ -12,7 +12,7 @@ followed it, and the episode each step belongs to. Three samplers:
   (mask 0) before the episode's start (controller burn-in + context).
 
 Priorities hold one loss per segment start; new entries get ``initial_priority``
-and :meth:`update_priorities` writes losses back to the indices a batch was
+and :meth:`write_priorities` writes losses back to the indices a batch was
 sampled from (the batch carries them), never to "the last batch".
 
 Storage. In memory by default (and the whole buffer goes into a checkpoint). With
@@ -38,9 +38,9 @@ import numpy as np
 import torch
 
 from ..atomic import write_text_atomic
+from ..modalities import get_modality
 from ..spec import ActionSpec, ObsSpec
 
-_DTYPES = {"image": np.uint8, "vector": np.float32, "categorical": np.int64, "grid": np.int64}
 MUTABLE = ("episode_end", "priority")  # written in place after the step (kept in memory, saved in checkpoints)
 
 
@@ -78,7 +78,8 @@ class ReplayBuffer:
         """Every field's per-step shape and dtype."""
         act_shape = (self.action_spec.n,) if self.action_spec.kind == "continuous" else ()
         act_dtype = np.float32 if self.action_spec.kind == "continuous" else np.int64
-        out = {f"obs/{m.kind}": (tuple(m.array_shape), _DTYPES[m.kind]) for m in self.obs_spec.modalities}
+        # each modality's dtype is its registry record's (simulus.modalities)
+        out = {f"obs/{m.kind}": (tuple(m.array_shape), get_modality(m.kind).dtype) for m in self.obs_spec.modalities}
         out.update(action=(act_shape, act_dtype), reward=((), np.float32), terminated=((), bool),
                    episode_start=((), np.int64), episode_end=((), np.int64), priority=((), np.float32))
         return {k: (shape, np.dtype(dtype)) for k, (shape, dtype) in out.items()}
@@ -256,7 +257,7 @@ class ReplayBuffer:
         mask = idx >= start
         return self._gather(np.maximum(idx, start), mask)
 
-    def cached_image_tokens(self, idx: np.ndarray, version: int, encode) -> torch.Tensor:
+    def cached_tokens(self, idx: np.ndarray, version: int, encode) -> torch.Tensor:
         """Image tokens of the stored frames ``idx`` (any shape) under tokenizer
         ``version``: frames encoded under another version (or never) are encoded now
         with ``encode(frames uint8 (N, H, W, 3)) -> tokens (N, n)`` and cached, so a
@@ -273,10 +274,15 @@ class ReplayBuffer:
             self._token_version[stale] = version
         return torch.from_numpy(self._tokens[flat].astype(np.int64)).view(*np.shape(idx), -1)
 
-    def update_priorities(self, indices: torch.Tensor | np.ndarray, losses: torch.Tensor | np.ndarray) -> None:
+    def write_priorities(self, indices: torch.Tensor | np.ndarray, losses: torch.Tensor | np.ndarray) -> None:
+        """Segment ``indices[i]``'s priority becomes ``losses[i]`` (SPEC 5: its last world-model loss)."""
         idx = np.asarray(indices.cpu() if torch.is_tensor(indices) else indices, np.int64)
         val = np.asarray(losses.detach().float().cpu() if torch.is_tensor(losses) else losses, np.float32)
         self.data["priority"][idx] = val
+
+    def priority_stats(self) -> dict[str, torch.Tensor]:
+        """The stored steps' priorities: ``mean`` (float64, as numpy computes it)."""
+        return {"mean": torch.as_tensor(self.data["priority"][: self.size].mean())}
 
     # ------------------------------------------------------------- checkpoints
     def commit(self) -> int:

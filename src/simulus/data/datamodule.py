@@ -4,7 +4,7 @@ the per-epoch iterator of phase-tagged batches that Lightning trains on."""
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterator, Protocol
 
@@ -21,7 +21,9 @@ from ..envs.registry import EnvConfig, benchmark_of, env_specs, make_env
 from ..envs.spaces import check_step
 from ..envs.state import capture_env_state, decode_plain, encode_plain, restore_env_state, state_support
 from ..rng import capture_rng, restore_rng
-from ..schedule import EpochPlan
+from ..phases import PHASES
+from ..schedule import EpochPlan, PlanStep, Schedule, SegmentLengths
+from ..spec import ActionSpec, ObsSpec
 from .buffer import PriorityConfig, ReplayBuffer
 
 
@@ -115,15 +117,15 @@ class Collector:
 
 
 class PhaseBatches(IterableDataset):
-    """One epoch of phase tags, in the plan's order: ``collect`` first (while the
-    schedule collects), then each phase's steps.
+    """One epoch's plan, step by step: ``collect`` first (while the schedule
+    collects), then each phase's updates.
 
-    The iterator yields only tags (``{"phase", "batch_size"}``): the DataModule
-    turns a tag into a sampled batch in :meth:`ReplayDataModule.on_before_batch_transfer`,
-    which Lightning calls right before the training step, after the previous step
-    has finished. So Lightning's one-batch prefetch never samples a batch before
-    the steps just collected are stored or before the previous world-model step
-    has written its priorities back."""
+    The iterator yields only tags (``{"plan_step": ...}``): the DataModule turns a
+    tag into its batch (:data:`simulus.phases.PHASES`' ``sample``) in
+    :meth:`ReplayDataModule.on_before_batch_transfer`, which Lightning calls right
+    before the training step, after the previous step has finished. So Lightning's
+    one-batch prefetch never samples a batch before the steps just collected are
+    stored or before the previous world-model step has written its priorities back."""
 
     def __init__(self, dm: "ReplayDataModule"):
         self.dm = dm
@@ -133,11 +135,8 @@ class PhaseBatches(IterableDataset):
         # resumes from a checkpoint, so the epoch comes from the DataModule's own
         # count of finished plans (saved in every checkpoint), not from the trainer.
         plan = self.dm.start_epoch()
-        if plan.collect_steps:
-            yield {"phase": "collect", "steps": plan.collect_steps}
-        for phase, steps, batch_size in plan.phases:
-            for _ in range(steps):
-                yield {"phase": phase, "batch_size": batch_size, "critic_only": plan.critic_only}
+        for step in plan.steps:
+            yield {"plan_step": asdict(step)}  # plain data: Lightning's batch handling copies it
         # every tag handed out: Lightning's prefetch gets here during the epoch's last
         # step, before the epoch-end checkpoint, which so records the next epoch
         self.dm.planned_epochs = plan.epoch + 1
@@ -158,11 +157,15 @@ class ReplayDataModule(pl.LightningDataModule):
         append-only memory-mapped files in ``<run>/replay/rank<r>/``, and each
         checkpoint commits only the steps collected since the previous one.
         ``memory``: the buffer lives in RAM and every checkpoint holds all of it.
+      schedule: the model's schedule (``simulus fit`` links ``model.schedule`` here).
+      segments: the segment lengths the model trains on (linked from
+        ``model.world_model`` and ``model.imagination``).
     """
 
     def __init__(self, env: EnvConfig | None = None, priority: PriorityConfig | None = None, epsilon: float = 0.01,
                  temperature: float = 1.0, temperature_overrides: dict[str, float] | None = None, seed: int = 0,
-                 replay_storage: str = "disk"):
+                 replay_storage: str = "disk", schedule: Schedule | None = None,
+                 segments: SegmentLengths | None = None):
         super().__init__()
         if replay_storage not in ("disk", "memory"):
             raise ValueError(f"data.replay_storage must be 'disk' or 'memory', not {replay_storage!r}")
@@ -172,14 +175,17 @@ class ReplayDataModule(pl.LightningDataModule):
         self.epsilon = epsilon
         self.temperature = (temperature_overrides or {}).get(self.env_cfg.id, temperature)
         self.seed = seed
+        self.schedule = schedule or Schedule()
+        self.segments = segments or SegmentLengths()
         self.env = None
+        self._specs: tuple[ObsSpec, ActionSpec] | None = None
+        self._probe_env = None  # the env that gave the specs: rank 0's training env
         self.buffer: ReplayBuffer | None = None
-        self.segment_lengths: dict[str, int] = {}
         self.planned_epochs = 0  # epochs whose plan was handed out in full: the next epoch to plan (0-based)
         self.env_steps = 0  # global: all ranks together (the budget the schedule counts)
         self.local_env_steps = 0  # this rank's share
         self.episodes = 0
-        self._policy: Policy | None = None  # the acting policy of the last collection
+        self._policy: Policy | None = None  # the acting policy (attach_policy)
         self._policy_state: dict | None = None  # a resumed acting policy's state, applied at the next collection
 
     @property
@@ -207,12 +213,38 @@ class ReplayDataModule(pl.LightningDataModule):
     def make_env(self, train: bool = True, seed: int | None = None):
         return make_env(self.env_cfg, train=train, seed=seed)
 
+    def env_specs(self) -> tuple[ObsSpec, ActionSpec]:
+        """The training environment's observation and action specs. ``simulus fit`` links
+        them to the model when it builds it, before the trainer runs ``setup``: the env
+        built here becomes rank 0's training env; other ranks build their own."""
+        if self._specs is None:
+            if self.env is not None:
+                self._specs = env_specs(self.env)
+            else:
+                self._probe_env = self.make_env(train=True, seed=self.seed)
+                self._specs = env_specs(self._probe_env)
+        return self._specs
+
+    @property
+    def obs_spec(self) -> ObsSpec:
+        return self.env_specs()[0]
+
+    @property
+    def action_spec(self) -> ActionSpec:
+        return self.env_specs()[1]
+
     def setup(self, stage: str | None = None) -> None:
         if self.env is not None:
             return
         seed = self.seed + self.rank
-        self.env = self.make_env(train=True, seed=seed)
-        self.obs_spec, self.action_spec = env_specs(self.env)
+        probe, self._probe_env = self._probe_env, None
+        if probe is not None and seed == self.seed:
+            self.env = probe
+        else:
+            if probe is not None:
+                probe.close()
+            self.env = self.make_env(train=True, seed=seed)
+        self._specs = env_specs(self.env)
         self.buffer = ReplayBuffer(self.obs_spec, self.action_spec, self.priority, capacity=4096, seed=seed,
                                    storage=self.storage_dir())
         self.collector = Collector(self.env, self.buffer, seed)
@@ -222,8 +254,20 @@ class ReplayDataModule(pl.LightningDataModule):
             self.env.close()
 
     # --------------------------------------------------------------- the loop
-    def collect(self, policy: Policy, steps: int) -> Collected:
-        """Collect this rank's share of ``steps`` (a global count)."""
+    def attach_policy(self, policy: Policy) -> None:
+        """The policy that collects the training steps (the agent's, given in its ``setup``)."""
+        self._policy = policy
+
+    def local_batch(self, step: PlanStep) -> int:
+        """This rank's share of a step's global batch size (at least 1)."""
+        return max(1, self.share(step.batch_size))
+
+    def collect(self, steps: int, policy: Policy | None = None) -> Collected:
+        """Collect this rank's share of ``steps`` (a global count) with the attached policy
+        (or ``policy``)."""
+        policy = self._policy if policy is None else policy
+        if policy is None:
+            raise RuntimeError("no policy to collect with: attach_policy(policy) first (the agent does in its setup)")
         local = self.share(steps)
         if self._policy_state is not None and hasattr(policy, "load_state_dict"):
             policy.load_state_dict(self._policy_state)
@@ -234,28 +278,26 @@ class ReplayDataModule(pl.LightningDataModule):
         self.episodes += len(finished.episodes)
         return finished
 
+    @property
+    def tokenizer_trains(self) -> bool:
+        """Whether an observation modality has a learned tokenizer (images: the VQ-VAE)."""
+        return "image" in self.obs_spec
+
+    def epoch_plan(self, epoch: int | None = None) -> EpochPlan:
+        """The plan of epoch ``epoch`` (default: the next one, 0-based ``planned_epochs``)."""
+        return self.schedule.plan(self.planned_epochs if epoch is None else epoch, self.tokenizer_trains)
+
     def start_epoch(self) -> EpochPlan:
-        """Ask the model (SimulusAgent) for the plan of the next epoch (0-based
-        ``planned_epochs``) and the segment lengths."""
-        model = self.trainer.lightning_module
-        self.segment_lengths = dict(model.segment_lengths())
-        return model.epoch_plan(self.planned_epochs)
+        return self.epoch_plan()
 
     def on_before_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
-        if batch.get("phase") in ("tokenizer", "world_model", "controller") and "batch_size" in batch:
-            # the schedule's batch sizes are global: each rank samples its share of its own shard
-            sampled = self.sample(batch["phase"], max(1, self.share(batch["batch_size"])), self.segment_lengths)
-            return {**sampled, "critic_only": bool(batch.get("critic_only", False))}
+        if "plan_step" in batch:  # a step of the plan: its batch, drawn now (the schedule's sizes are global)
+            return self.sample(PlanStep(**batch["plan_step"]))
         return batch
 
-    def sample(self, phase: str, batch_size: int, lengths: dict[str, int]) -> dict:
-        if phase == "tokenizer":
-            return {"phase": phase, "obs": self.buffer.sample_frames(batch_size)}
-        if phase == "world_model":
-            return {"phase": phase, **self.buffer.sample_segments(batch_size, lengths["world_model"])}
-        if phase == "controller":
-            return {"phase": phase, **self.buffer.sample_burn_in(batch_size, lengths["controller"], lengths["context"])}
-        raise ValueError(f"unknown phase {phase!r}")
+    def sample(self, step: PlanStep) -> dict:
+        """The batch of one plan step, as the training step gets it."""
+        return {"phase": step.phase, **PHASES[step.phase].sample(self, step)}
 
     def train_dataloader(self) -> DataLoader:
         return DataLoader(PhaseBatches(self), batch_size=None, num_workers=0)

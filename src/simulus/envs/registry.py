@@ -14,6 +14,8 @@ from typing import Any
 
 import gymnasium as gym
 
+from .. import benchmarks
+from ..benchmarks import benchmark_of, env_kind  # noqa: F401 - benchmark_of: re-exported
 from ..spec import ActionSpec, ObsSpec
 from .spaces import (CanonicalObservation, RescaleActions, ShiftDiscreteActions, action_spec_from_space,
                      obs_spec_from_space)
@@ -74,39 +76,19 @@ def _dmc_task(env_id: str) -> str | None:
     return resolve_dmc_task(env_id)
 
 
-def env_kind(env_id: str) -> str:
-    """Which maker builds ``env_id``: ``atari`` (every game ale-py ships, any spelling:
-    ``Breakout``, ``space_invaders``, ``ALE/Pong-v5``), ``dmc``, ``craftax`` or ``gym``."""
-    if _dmc_task(env_id) is not None:
-        return "dmc"
-    if env_id.startswith("Craftax"):
-        return "craftax"
-    if _atari_game(env_id) is not None:
-        return "atari"
-    return "gym"
+def _craftax_id(env_id: str) -> str | None:
+    """``env_id`` if the Craftax maker builds it (a ``Craftax...`` id), else None."""
+    return env_id if env_id.startswith("Craftax") else None
+
+
+# env_kind (which maker builds an id) and benchmark_of (whose scores its runs report) come
+# from simulus.benchmarks, whose records name the resolvers above and the makers below.
 
 
 def canonical_env_id(env_id: str) -> str:
     """The id as runs and reports name it: ``breakout`` -> ``Breakout``, ``DMC/walker-run-v0``
     -> ``walker-run``; other ids unchanged."""
-    kind = env_kind(env_id)
-    if kind == "atari":
-        return _atari_game(env_id) or env_id
-    if kind == "dmc":
-        return _dmc_task(env_id) or env_id
-    return env_id
-
-
-def benchmark_of(env_id: str) -> str:
-    """The benchmark whose scores a run of ``env_id`` reports: ``atari`` (the 26 games
-    of Atari 100K, human-normalised), ``dmc``, ``craftax``, or ``gym`` (raw returns:
-    every other env, other ALE games included)."""
-    kind = env_kind(env_id)
-    if kind == "atari":
-        from .atari import is_atari_100k_game
-
-        return "atari" if is_atari_100k_game(env_id) else "gym"
-    return kind
+    return benchmarks.resolve_env(env_id)[1]
 
 
 # Gymnasium ids registered on importing a package: id prefix -> (package, the extra that installs it).
@@ -149,29 +131,43 @@ def _gymnasium_env(env_id: str, observation: dict[str, Any] | None = None, pixel
     return env
 
 
+# The makers of the benchmarks' records (simulus.benchmarks), all called as
+# ``maker(cfg, train=..., seed=...)``.
+
+
+def _make_atari(cfg: EnvConfig, *, train: bool, seed: int | None) -> gym.Env:
+    from .atari import make_atari_env
+
+    return make_atari_env(cfg.id, train=train, seed=seed, **cfg.kwargs)
+
+
+def _make_dmc(cfg: EnvConfig, *, train: bool, seed: int | None) -> gym.Env:
+    from .dmc import make_dmc_env
+
+    return make_dmc_env(cfg.id, seed=seed, **cfg.kwargs)
+
+
+def _make_craftax(cfg: EnvConfig, *, train: bool, seed: int | None) -> gym.Env:
+    from .craftax import make_craftax_env
+
+    return make_craftax_env(cfg.id, seed=seed, **cfg.kwargs)
+
+
+def _make_gymnasium(cfg: EnvConfig, *, train: bool, seed: int | None) -> gym.Env:
+    env = _gymnasium_env(cfg.id, observation=cfg.observation, pixels=cfg.pixels, **cfg.kwargs)
+    if seed is not None:
+        env.action_space.seed(seed)
+    return env
+
+
 def make_env(cfg: EnvConfig, *, train: bool = True, seed: int | None = None) -> gym.Env:
-    """Build the environment; ``train`` selects training-time or test-time wrappers."""
+    """Build the environment with the maker of the benchmark record that claims its id
+    (:func:`simulus.benchmarks.env_kind`); ``train`` selects training-time or test-time wrappers."""
     kind = env_kind(cfg.id)
-    if kind != "gym" and (cfg.observation is not None or cfg.pixels is not None):
+    if kind != benchmarks.FALLBACK and (cfg.observation is not None or cfg.pixels is not None):
         raise ValueError(f"env.observation and env.pixels apply to generic gymnasium ids; {cfg.id!r} is built by the "
                          f"{kind} maker, which already gives canonical observations")
-    if kind == "atari":
-        from .atari import make_atari_env
-
-        env = make_atari_env(cfg.id, train=train, seed=seed, **cfg.kwargs)
-    elif kind == "dmc":
-        from .dmc import make_dmc_env
-
-        env = make_dmc_env(cfg.id, seed=seed, **cfg.kwargs)
-    elif kind == "craftax":
-        from .craftax import make_craftax_env
-
-        env = make_craftax_env(cfg.id, seed=seed, **cfg.kwargs)
-    else:
-        env = _gymnasium_env(cfg.id, observation=cfg.observation, pixels=cfg.pixels, **cfg.kwargs)
-        if seed is not None:
-            env.action_space.seed(seed)
-    return env
+    return benchmarks.resolve(benchmarks.benchmark(kind).maker)(cfg, train=train, seed=seed)
 
 
 def env_specs(env: gym.Env) -> tuple[ObsSpec, ActionSpec]:

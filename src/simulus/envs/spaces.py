@@ -23,12 +23,21 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..spec import MODALITY_ORDER, ActionSpec, ModalitySpec, ObsSpec
+from ..modalities import get_modality, modality_order
+from ..spec import ActionSpec, ModalitySpec, ObsSpec
 
 WHOLE_OBSERVATION_KEY = "obs"
 """The key that declares the whole observation of an env whose observation space is not a Dict."""
-DECLARABLE = (*MODALITY_ORDER, "drop")
-"""What a key can be declared as: one of the modalities, or ``drop`` (left out)."""
+
+
+def declarable() -> tuple[str, ...]:
+    """What a key can be declared as: one of the registered modalities, or ``drop`` (left out)."""
+    return (*modality_order(), "drop")
+
+
+def _vocab_kinds() -> tuple[str, ...]:
+    """The modalities a ``vocab`` can be declared for (integer ones: categorical, grid)."""
+    return tuple(kind for kind in modality_order() if get_modality(kind).integer)
 
 
 class UnsupportedSpaceError(TypeError):
@@ -50,24 +59,13 @@ def _is_integer_box(space: spaces.Space) -> bool:
 
 
 def obs_spec_from_space(space: spaces.Space) -> ObsSpec:
-    """ObsSpec of a canonical Dict space (keys image/vector/categorical/grid)."""
-    if not isinstance(space, spaces.Dict) or not set(space.spaces) <= set(MODALITY_ORDER):
+    """ObsSpec of a canonical Dict space (keys: registered modality kinds, image/vector/categorical/grid);
+    each kind's spec comes from its registry record (``Modality.from_space``)."""
+    order = modality_order()
+    if not isinstance(space, spaces.Dict) or not set(space.spaces) <= set(order):
         raise UnsupportedSpaceError(f"not a canonical Simulus observation space: {space}")
-    mods = []
-    for kind in MODALITY_ORDER:
-        if kind not in space.spaces:
-            continue
-        sub = space.spaces[kind]
-        if kind == "image":
-            mods.append(ModalitySpec("image", tuple(sub.shape)))
-        elif kind == "vector":
-            mods.append(ModalitySpec("vector", (int(np.prod(sub.shape)),)))
-        elif kind == "categorical":
-            mods.append(ModalitySpec("categorical", (len(sub.nvec),), tuple(int(v) for v in sub.nvec)))
-        else:
-            nvec = np.asarray(sub.nvec)
-            mods.append(ModalitySpec("grid", tuple(nvec.shape[:2]), tuple(int(v) for v in nvec.reshape(-1, nvec.shape[-1]).max(0))))
-    return ObsSpec(tuple(mods))
+    return ObsSpec(tuple(ModalitySpec(kind, *get_modality(kind).from_space(space.spaces[kind]))
+                         for kind in order if kind in space.spaces))
 
 
 def action_spec_from_space(space: spaces.Space) -> ActionSpec:
@@ -114,20 +112,20 @@ def normalize_observation_declarations(observation: dict[str, Any] | None) -> di
             out[str(key)] = "drop"
             continue
         if not isinstance(decl, dict) or "modality" not in decl:
-            raise ValueError(f"{where} must be 'drop' or {{modality: <{'|'.join(MODALITY_ORDER)}>, vocab: ...}}, got {decl!r}")
+            raise ValueError(f"{where} must be 'drop' or {{modality: <{'|'.join(modality_order())}>, vocab: ...}}, got {decl!r}")
         unknown = sorted(set(decl) - {"modality", "vocab"})
         if unknown:
             raise ValueError(f"{where} has unknown fields {unknown}; allowed: modality, vocab")
         modality = decl["modality"]
-        if modality not in DECLARABLE:
-            raise ValueError(f"{where}: unknown modality {modality!r}; expected one of {DECLARABLE}")
+        if modality not in declarable():
+            raise ValueError(f"{where}: unknown modality {modality!r}; expected one of {declarable()}")
         if modality == "drop":
             out[str(key)] = "drop"
             continue
         entry: dict[str, Any] = {"modality": modality}
         if decl.get("vocab") is not None:
-            if modality not in ("categorical", "grid"):
-                raise ValueError(f"{where}: vocab only applies to categorical and grid modalities, not {modality}")
+            if modality not in _vocab_kinds():
+                raise ValueError(f"{where}: vocab only applies to {' and '.join(_vocab_kinds())} modalities, not {modality}")
             vocab = _plain(decl["vocab"])
             items = vocab if isinstance(vocab, list) else [vocab]
             if not items or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in items):
@@ -153,7 +151,7 @@ class _Entry:
 
     @property
     def bound(self) -> np.ndarray | None:
-        return np.asarray(self.space.nvec) if self.kind in ("categorical", "grid") else None
+        return np.asarray(self.space.nvec) if get_modality(self.kind).integer else None
 
 
 def _mapping_hint(name: str) -> str:
@@ -249,7 +247,9 @@ def _declared_entry(key: Any, space: spaces.Space, decl: dict[str, Any]) -> _Ent
             return _Entry(key, "categorical", spaces.MultiDiscrete(_vocab(vocab, n, name, "variable")))
         raise UnsupportedSpaceError(
             f"{refuse}: categorical needs Discrete, MultiDiscrete, MultiBinary or an integer Box (with vocab)")
-    # grid
+    if kind != "grid":
+        raise UnsupportedSpaceError(
+            f"{refuse}: no gymnasium space maps to the {kind} modality yet (envs/spaces.py, _declared_entry)")
     shape = np.shape(space.nvec) if isinstance(space, spaces.MultiDiscrete) else tuple(getattr(space, "shape", None) or ())
     if not (isinstance(space, spaces.MultiDiscrete) or _is_integer_box(space)) or len(shape) not in (2, 3):
         raise UnsupportedSpaceError(
@@ -302,17 +302,19 @@ class CanonicalObservation(gym.ObservationWrapper, gym.utils.RecordConstructorAr
         if not self._plan:
             raise UnsupportedSpaceError(f"nothing is left of the observation {env.observation_space} after `drop`")
         out: dict[str, spaces.Space] = {}
-        vec = [e for e in self._plan if e.kind == "vector"]
-        cat = [e for e in self._plan if e.kind == "categorical"]
-        for e in self._plan:
-            if e.kind in ("image", "grid"):
-                out[e.kind] = e.space
-        if vec:
-            n = sum(int(e.space.shape[0]) for e in vec)
-            out["vector"] = spaces.Box(-np.inf, np.inf, (n,), np.float32)
-        if cat:
-            out["categorical"] = spaces.MultiDiscrete(np.concatenate([np.asarray(e.space.nvec) for e in cat]))
-        self.observation_space = spaces.Dict({k: out[k] for k in MODALITY_ORDER if k in out})
+        for kind in modality_order():
+            parts = [e for e in self._plan if e.kind == kind]
+            record = get_modality(kind)
+            if not parts:
+                continue
+            if not record.concatenate:  # at most one (_make_plan)
+                out[kind] = parts[-1].space
+            elif record.integer:  # several integer parts: one MultiDiscrete
+                out[kind] = spaces.MultiDiscrete(np.concatenate([np.asarray(e.space.nvec) for e in parts]))
+            else:  # several numeric parts: one flat Box
+                n = sum(int(e.space.shape[0]) for e in parts)
+                out[kind] = spaces.Box(-np.inf, np.inf, (n,), np.dtype(record.dtype))
+        self.observation_space = spaces.Dict(out)
 
     @staticmethod
     def _make_plan(space: spaces.Space, declared: dict[str, Any]) -> list[_Entry]:
@@ -334,7 +336,7 @@ class CanonicalObservation(gym.ObservationWrapper, gym.utils.RecordConstructorAr
             if decl == "drop":
                 continue
             plan.append(_auto_entry(key, sub) if decl is None else _declared_entry(key, sub, decl))
-        for kind in ("image", "grid"):
+        for kind in (k for k in modality_order() if not get_modality(k).concatenate):
             keys = [e.name for e in plan if e.kind == kind]
             if len(keys) > 1:
                 raise UnsupportedSpaceError(
@@ -345,7 +347,7 @@ class CanonicalObservation(gym.ObservationWrapper, gym.utils.RecordConstructorAr
     @staticmethod
     def _checked(entry: _Entry, value: Any) -> np.ndarray:
         x = np.asarray(value).astype(np.int64)
-        if entry.kind == "categorical":
+        if get_modality(entry.kind).concatenate:
             x = x.reshape(-1)
         elif entry.add_channel:
             x = x[..., None]
@@ -356,7 +358,7 @@ class CanonicalObservation(gym.ObservationWrapper, gym.utils.RecordConstructorAr
         if bad.any():
             idx = np.unravel_index(int(np.flatnonzero(bad)[0]), x.shape)
             value_at, vocab_at = int(x[idx] + (0 if entry.start is None else entry.start[idx])), int(bound[idx])
-            if entry.kind == "grid":
+            if get_modality(entry.kind).multichannel:
                 channel = idx[-1]
                 vocab = bound.reshape(-1, bound.shape[-1]).max(0).tolist()
                 raise ValueError(
@@ -364,27 +366,24 @@ class CanonicalObservation(gym.ObservationWrapper, gym.utils.RecordConstructorAr
                     f"{tuple(int(i) for i in idx[:2])}, outside [0, {vocab_at}) of the declared vocab {vocab}; "
                     "fix the vocab in the env's observation declaration")
             raise ValueError(
-                f"observation key {entry.name!r} (categorical): variable {int(idx[0])} has value {value_at}, "
+                f"observation key {entry.name!r} ({entry.kind}): variable {int(idx[0])} has value {value_at}, "
                 f"outside [0, {vocab_at}) of the vocab {bound.tolist()}; fix the vocab in the env's observation declaration")
         return x
 
     def observation(self, obs):
-        vec, cat, out = [], [], {}
+        parts: dict[str, list[np.ndarray]] = {}
         for e in self._plan:
             value = obs if e.key is None else obs[e.key]
-            if e.kind == "vector":
-                vec.append(np.asarray(value, np.float32).reshape(-1))
-            elif e.kind == "categorical":
-                cat.append(self._checked(e, value))
-            elif e.kind == "image":
-                out["image"] = np.asarray(value, np.uint8)
+            record = get_modality(e.kind)
+            if record.integer:  # checked against its vocabulary
+                x = self._checked(e, value)
             else:
-                out["grid"] = self._checked(e, value)
-        if vec:
-            out["vector"] = np.concatenate(vec)
-        if cat:
-            out["categorical"] = np.concatenate(cat)
-        return {k: out[k] for k in MODALITY_ORDER if k in out}
+                x = np.asarray(value, record.dtype)
+                if record.concatenate:
+                    x = x.reshape(-1)
+            parts.setdefault(e.kind, []).append(x)
+        return {k: np.concatenate(parts[k]) if get_modality(k).concatenate else parts[k][-1]
+                for k in modality_order() if k in parts}
 
 
 class RescaleActions(gym.ActionWrapper, gym.utils.RecordConstructorArgs):

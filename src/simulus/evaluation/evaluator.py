@@ -86,7 +86,7 @@ def run_episodes(agent, make_env: Callable[[int], object], episodes: int, num_en
                     policy.reset(row)
                     still.append(row)
             if len(still) < len(active):
-                policy.state = policy.state.select(np.array(still))
+                policy.keep_rows(still)
                 active = [active[r] for r in still]
     finally:
         agent.train(was_training)

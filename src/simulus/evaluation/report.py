@@ -56,16 +56,14 @@ from typing import Any
 
 import numpy as np
 
+from simulus import benchmarks as _registry
 from simulus.evaluation import aggregate as agg
 from simulus.atomic import write_text_atomic
 from simulus.evaluation.results import ResultError, find_result_files, load_result
 from simulus.evaluation.scores import (
-    BENCHMARKS,
-    NORMALIZATION,
     Curve,
     MethodScores,
     benchmark_tasks,
-    atari_reference,
     canonical_task,
     list_baselines,
     load_baseline,
@@ -94,15 +92,15 @@ REPORT_FORMAT = "simulus-report/1"
 CURVE_MAX_REPS = 2000
 """Bootstrap replications for profiles and curves are capped at this (rliable's default)."""
 
-BENCHMARK_TITLES = {"atari": "Atari 100K", "dmc": "DMC proprioception 500K", "craftax": "Craftax-1M", "gym": "gym"}
+BENCHMARK_TITLES = {name: b.title for name, b in _registry.BENCHMARKS.items()}
+"""Title of each benchmark (its record's ``title``; the report reads the records)."""
 
-SCORE_LABELS = {
-    "atari": "human-normalised score",
-    "dmc": "return / 1000",
-    "craftax": "return / 226 (fraction of max)",
-    "gym": "raw return",
-}
-"""Short axis labels of the normalised score of each benchmark."""
+SCORE_LABELS = {name: b.score_label for name, b in _registry.BENCHMARKS.items()}
+"""Short axis labels of the normalised score of each benchmark (its record's ``score_label``)."""
+
+
+def _title(benchmark: str) -> str:
+    return _registry.benchmark(benchmark).title
 
 
 class ReportError(RuntimeError):
@@ -254,16 +252,21 @@ class Report:
         return benchmark_tasks(self.benchmark)
 
     @property
+    def spec(self) -> _registry.Benchmark:
+        """The benchmark's record."""
+        return _registry.benchmark(self.benchmark)
+
+    @property
     def metrics(self) -> tuple[str, ...]:
         """The metrics the report shows: all but the optimality gap for raw returns (``gym``)."""
-        return tuple(m for m in agg.METRICS if not (self.benchmark == "gym" and m == "optimality_gap"))
+        return tuple(m for m in agg.METRICS if self.spec.normalised or m != "optimality_gap")
 
     def to_json(self) -> dict[str, Any]:
         """The content of ``report.json``."""
         return {
             "format": REPORT_FORMAT,
             "benchmark": self.benchmark,
-            "normalization": NORMALIZATION[self.benchmark],
+            "normalization": self.spec.normalization,
             "settings": self.settings,
             "tasks": list(self.tasks),
             "shared_tasks": {"tasks": self.shared_tasks, "n_tasks": len(self.shared_tasks), "rule": self.shared_rule},
@@ -302,21 +305,21 @@ class Report:
         s = self.settings
         n_shared = len(self.shared_tasks)
         lines = [
-            f"# Simulus report: {BENCHMARK_TITLES[self.benchmark]}",
+            f"# Simulus report: {self.spec.title}",
             "",
-            f"- Normalised score: {NORMALIZATION[self.benchmark]}.",
+            f"- Normalised score: {self.spec.normalization}.",
             f"- **Shared task set: {_plural(n_shared, 'task')}** ({self.shared_rule}): {_task_list(self.shared_tasks)}. "
             "Every method is compared on these tasks: the aggregates table, the probability of improvement "
             "(on the tasks each pair shares) and the figures.",
             f"- {s['confidence']:.0%} stratified bootstrap CIs ({s['reps']} replications, seed {s['seed']}); "
-            + ("IQM" if self.benchmark == "gym" else "IQM and optimality gap (gamma = 1)")
+            + ("IQM and optimality gap (gamma = 1)" if self.spec.normalised else "IQM")
             + " over all run x task scores, median and mean of per-task means.",
             f"- Unequal seed counts: {s['unequal_seeds']}.",
             f"- Inputs: {len(self.inputs['used'])} result file(s) used, {len(self.inputs['skipped'])} skipped.",
         ]
-        if self.benchmark == "gym":
+        if not self.spec.normalised:
             lines.append("- Scores are raw returns: the optimality gap (gamma = 1) has no meaning here and is not reported.")
-        show_superhuman = self.benchmark == "atari"
+        show_superhuman = self.spec.reference_scores is not None
         lines += ["", f"## Aggregates on the shared tasks ({_plural(n_shared, 'task')})", ""]
         lines += self._aggregate_table(
             {name: (m.tasks, m.runs_per_task, m.estimates, m.superhuman) for name, m in self.methods.items()},
@@ -405,9 +408,9 @@ class Report:
         tasks = list(self.tasks) or sorted({t for m in self.methods.values() for t in m.per_task})
         extra = sorted({t for m in self.methods.values() for t in m.per_task} - set(tasks))
         rows = [t for t in tasks + extra if any(t in m.per_task for m in self.methods.values())] or tasks + extra
-        atari = self.benchmark == "atari"
+        references = self.spec.reference_scores  # (random, human) per task: Atari
         mark_shared = set(self.shared_tasks) != set(rows)
-        header = ["Task"] + (["Shared"] if mark_shared else []) + (["Random", "Human"] if atari else []) + names
+        header = ["Task"] + (["Shared"] if mark_shared else []) + (["Random", "Human"] if references else []) + names
         lines = [
             "",
             "## Per-task mean scores",
@@ -422,8 +425,8 @@ class Report:
         shared = set(self.shared_tasks)
         for task in rows:
             cells = [task] + (["yes" if task in shared else ""] if mark_shared else [])
-            if atari:
-                random, human = atari_reference(task)
+            if references:
+                random, human = _registry.resolve(references)(task)
                 cells += [f"{random:.1f}", f"{human:.1f}"]
             for name in names:
                 method = self.methods[name]
@@ -585,7 +588,7 @@ def _prepare(method: MethodScores, benchmark: str, expected: Sequence[str], warn
         _warn(
             warnings,
             f"{method.name}: {len(missing)} of {len(expected)} {benchmark} tasks missing ({_task_list(missing, 8)}); "
-            f"it has {_plural(len(order), 'task')}: not a complete {BENCHMARK_TITLES[benchmark]} result",
+            f"it has {_plural(len(order), 'task')}: not a complete {_title(benchmark)} result",
         )
     per_task = {
         t: TaskSummary(
@@ -630,7 +633,7 @@ def _shared_task_set(
         return [t for t in expected if t in tasks] + sorted(tasks - set(expected))
 
     if not runs:
-        return list(expected), f"no runs: the {BENCHMARK_TITLES[benchmark]} tasks"
+        return list(expected), f"no runs: the {_title(benchmark)} tasks"
     common = set.intersection(*(set(prepared[n].tasks) for n in runs))
     if common:
         return ordered(common), "the tasks of the runs" if len(runs) == 1 else "the tasks every run variant has"
@@ -705,12 +708,14 @@ def build_report(
     benchmark, run_methods, inputs = collect_runs(run_dirs, benchmark, warnings)
     if benchmark is None:
         raise ReportError("no usable run results; pass --benchmark to report published baselines alone")
-    if benchmark not in BENCHMARKS:
-        raise ReportError(f"unknown benchmark {benchmark!r}; expected one of {', '.join(BENCHMARKS)}")
+    try:
+        spec = _registry.benchmark(benchmark)
+    except ValueError as err:
+        raise ReportError(str(err)) from None
     methods: dict[str, MethodScores] = dict(sorted(run_methods.items()))
-    if baselines and benchmark == "gym":
-        _warn(warnings, "no published baselines exist for gym environments")
-    for name in _select_baselines(benchmark, baselines, warnings) if benchmark != "gym" else []:
+    if baselines and spec.baselines is None:
+        _warn(warnings, f"no published baselines exist for {benchmark} environments")
+    for name in _select_baselines(benchmark, baselines, warnings) if spec.baselines is not None else []:
         scores = load_baseline(benchmark, name)
         key = name
         if any(key.lower() == m.lower() for m in methods):
@@ -751,10 +756,10 @@ def build_report(
             own_sets[name] = _matrix(prep, prep.tasks)
             _warn_dropped(warnings, name, "its aggregates over all its tasks", prep, *own_sets[name])
     mixed = [name for name, (tasks, _, _) in shared_sets.items() if len(tasks) > 1]
-    if benchmark == "gym" and mixed:
+    if not spec.normalised and mixed:
         _warn(
             warnings,
-            f"gym scores are raw returns, on a different scale for every task: the aggregates of {', '.join(mixed)} "
+            f"{benchmark} scores are raw returns, on a different scale for every task: the aggregates of {', '.join(mixed)} "
             "mix those scales; read the per-task table",
         )
     cut = [name for name in own_sets]
@@ -779,7 +784,7 @@ def build_report(
     own_estimates = agg.interval_estimates(
         {name: m for name, (_, m, _) in own_sets.items()}, reps=reps, seed=seed, confidence=confidence
     )
-    if benchmark == "gym":  # raw returns: min(score, 1) is meaningless
+    if not spec.normalised:  # raw returns: min(score, 1) is meaningless
         nan = agg.Estimate(math.nan, math.nan, math.nan)
         for table in (estimates, own_estimates):
             for est in table.values():
@@ -811,7 +816,7 @@ def build_report(
     curves = agg.sample_efficiency_curves(curve_inputs, reps=side_reps, seed=seed, confidence=confidence)
 
     def superhuman(tasks: Sequence[str], prep: _Prepared) -> int | None:
-        if benchmark != "atari":
+        if spec.reference_scores is None:  # not human-normalised
             return None
         return agg.superhuman_count({t: prep.per_task[t].normalized_mean for t in tasks})
 
@@ -886,7 +891,7 @@ def write_report(report: Report, out_dir: str | os.PathLike[str], figures: bool 
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     if figures:
-        label = SCORE_LABELS[report.benchmark]
+        label = report.spec.score_label
         where = f"{_plural(len(report.shared_tasks), 'shared task')}"
         colors = agg.method_colors(list(report.methods))
         estimates = {name: m.estimates for name, m in report.methods.items()}
@@ -930,7 +935,8 @@ def _parser() -> argparse.ArgumentParser:
         "curves, all on the tasks the runs share (named in the report).",
     )
     parser.add_argument("run_dirs", nargs="*", metavar="RUN_DIR", help="directories searched recursively for results.json")
-    parser.add_argument("--benchmark", choices=BENCHMARKS, help="benchmark to report (default: inferred from the runs)")
+    parser.add_argument("--benchmark", choices=tuple(_registry.BENCHMARKS),
+                        help="benchmark to report (default: inferred from the runs)")
     parser.add_argument(
         "--baselines",
         nargs="+",
@@ -950,7 +956,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``simulus report``; returns the process exit status."""
     args = _parser().parse_args(argv)
     if args.list_baselines:
-        for benchmark in (args.benchmark,) if args.benchmark else BENCHMARKS[:3]:
+        shipping = [name for name, b in _registry.BENCHMARKS.items() if b.baselines is not None]
+        for benchmark in (args.benchmark,) if args.benchmark else shipping:
             print(f"{benchmark}: {', '.join(list_baselines(benchmark))}")
         return 0
     if args.reps < 1:
@@ -965,7 +972,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     out = Path(args.out) if args.out else (Path(args.run_dirs[0]) / "report" if args.run_dirs else Path("report"))
     written = write_report(report, out, figures=not args.no_figures)
-    print(f"{BENCHMARK_TITLES[report.benchmark]}: {len(report.methods)} method(s)")
+    print(f"{report.spec.title}: {len(report.methods)} method(s)")
     print(f"shared task set ({report.shared_rule}): {_plural(len(report.shared_tasks), 'task')}: "
           f"{_task_list(report.shared_tasks, 8)}")
     for name, m in report.methods.items():

@@ -36,6 +36,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from .. import benchmarks as _registry
 from ..atomic import atomic_write
 
 __all__ = [
@@ -56,8 +57,9 @@ RESULT_FORMAT = "simulus-result/1"
 RESULT_FILENAME = "results.json"
 """Name of the result file; the report searches run directories recursively for it."""
 
-BENCHMARKS = ("atari", "dmc", "craftax", "gym")
-"""Benchmarks a result may belong to (``gym``: any other gymnasium environment)."""
+BENCHMARKS = tuple(_registry.BENCHMARKS)
+"""Benchmarks a result may belong to (``gym``: any other gymnasium environment): the names of
+:data:`simulus.benchmarks.BENCHMARKS`, which validation reads."""
 
 DEFAULT_VARIANT = "Simulus (this repo)"
 """Method name for runs whose result does not name a ``variant``."""
@@ -133,8 +135,8 @@ def validate_result(data: Any, source: str | os.PathLike[str] | None = None) -> 
         raise ResultError(f"{where}missing required field(s): {', '.join(missing)}")
     result = dict(data)
     try:
-        if result["benchmark"] not in BENCHMARKS:
-            raise ValueError(f"unknown benchmark {result['benchmark']!r} (expected one of {BENCHMARKS})")
+        if not isinstance(result["benchmark"], str) or result["benchmark"] not in _registry.BENCHMARKS:
+            raise ValueError(f"unknown benchmark {result['benchmark']!r} (expected one of {tuple(_registry.BENCHMARKS)})")
         if not isinstance(result["env_id"], str) or not result["env_id"]:
             raise ValueError("'env_id' must be a non-empty string")
         if not isinstance(result["seed"], int) or isinstance(result["seed"], bool):

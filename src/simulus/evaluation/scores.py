@@ -39,6 +39,9 @@ from typing import Any
 
 import numpy as np
 
+from .. import benchmarks as _registry
+from ..benchmarks import CRAFTAX_MAX_REWARD, CRAFTAX_TASK, DMC_MAX_RETURN
+
 __all__ = [
     "BENCHMARKS",
     "CRAFTAX_MAX_REWARD",
@@ -57,17 +60,9 @@ __all__ = [
     "resolve_baseline",
 ]
 
-BENCHMARKS = ("atari", "dmc", "craftax", "gym")
-"""Benchmarks the evaluation code knows; only the first three ship baselines."""
-
-DMC_MAX_RETURN = 1000.0
-"""Maximum episode return of a DMC task: the DMC normaliser."""
-
-CRAFTAX_MAX_REWARD = 226.0
-"""Maximum episode reward of ``Craftax-Symbolic-v1``: the Craftax normaliser."""
-
-CRAFTAX_TASK = "Craftax-Symbolic-v1"
-"""The single Craftax task; the published Craftax runs are filed under it."""
+BENCHMARKS = tuple(_registry.BENCHMARKS)
+"""Names of the benchmarks the evaluation code knows (:data:`simulus.benchmarks.BENCHMARKS`,
+whose records this module reads); only the first three ship baselines."""
 
 CRAFTAX_STEPS_PER_EPOCH = 100
 """Environment steps per Simulus epoch on Craftax (turns published epochs into steps)."""
@@ -75,13 +70,8 @@ CRAFTAX_STEPS_PER_EPOCH = 100
 CRAFTAX_BUDGET = 1_000_000
 """Interaction budget of Craftax-1M."""
 
-NORMALIZATION = {
-    "atari": "human-normalised score (score - random) / (human - random)",
-    "dmc": f"return / {DMC_MAX_RETURN:g}",
-    "craftax": f"return / {CRAFTAX_MAX_REWARD:g} (fraction of the maximum reward; x100 = % of max)",
-    "gym": "raw return (not normalised)",
-}
-"""Human-readable description of each benchmark's normalisation."""
+NORMALIZATION = {name: b.normalization for name, b in _registry.BENCHMARKS.items()}
+"""Human-readable description of each benchmark's normalisation (its record's ``normalization``)."""
 
 _REFERENCE_STEMS = {"HUMAN", "RANDOM"}
 _CRAFTAX_MULTI = "craftax_baselines"
@@ -119,10 +109,8 @@ class MethodScores:
     sources: dict[str, list[str]] = field(default_factory=dict)
 
 
-def _check_benchmark(benchmark: str) -> str:
-    if benchmark not in BENCHMARKS:
-        raise ValueError(f"unknown benchmark {benchmark!r}; expected one of {', '.join(BENCHMARKS)}")
-    return benchmark
+def _check_benchmark(benchmark: str) -> _registry.Benchmark:
+    return _registry.benchmark(benchmark)  # ValueError naming the known ones
 
 
 def _baseline_dir(benchmark: str):
@@ -166,15 +154,14 @@ def benchmark_tasks(benchmark: str) -> tuple[str, ...]:
     """The tasks a complete report of ``benchmark`` covers (empty for ``gym``).
 
     Atari: the 26 games of Atari 100K; DMC: the 18 proprioception tasks;
-    Craftax: :data:`CRAFTAX_TASK`.
+    Craftax: :data:`CRAFTAX_TASK` (the record's ``tasks``, else the sorted keys of
+    its ``tasks_file``).
     """
-    _check_benchmark(benchmark)
-    if benchmark == "atari":
-        return tuple(sorted(_atari_references()[0]))
-    if benchmark == "dmc":
-        return tuple(sorted(_read_baseline_file("dmc", "Simulus")))
-    if benchmark == "craftax":
-        return (CRAFTAX_TASK,)
+    spec = _check_benchmark(benchmark)
+    if spec.tasks:
+        return tuple(spec.tasks)
+    if spec.tasks_file is not None:
+        return tuple(sorted(_read_baseline_file(benchmark, spec.tasks_file)))
     return ()
 
 
@@ -190,17 +177,18 @@ def canonical_task(benchmark: str, env_id: str) -> str | None:
     ``ms_pacman`` all give ``MsPacman``; ``walker_walk`` gives ``walker-walk``.
     For ``gym`` every id is its own task.
     """
-    _check_benchmark(benchmark)
-    if benchmark == "gym":
+    spec = _check_benchmark(benchmark)
+    if not spec.has_tasks:
         return env_id
     tasks = benchmark_tasks(benchmark)
     name = env_id.strip()
-    name = re.sub(r"^(ALE|dmc|dm_control|craftax)[/:]", "", name, flags=re.IGNORECASE)
+    prefixes = "|".join(re.escape(p) for b in _registry.BENCHMARKS.values() for p in b.id_prefixes)
+    if prefixes:
+        name = re.sub(rf"^({prefixes})[/:]", "", name, flags=re.IGNORECASE)
     name = re.sub(r"-v\d+$", "", name)
     name = re.sub(r"(NoFrameskip|Deterministic)$", "", name)
     lookup = {_squash(t): t for t in tasks}
-    if benchmark == "craftax":
-        lookup.update({_squash(CRAFTAX_TASK): CRAFTAX_TASK, "craftaxsymbolic": CRAFTAX_TASK, "craftax": CRAFTAX_TASK})
+    lookup.update({_squash(alias): task for alias, task in spec.task_aliases})
     return lookup.get(_squash(name)) or lookup.get(_squash(env_id))
 
 
@@ -218,27 +206,28 @@ def human_normalized_score(game: str, score: float | np.ndarray | Sequence[float
 
 
 def normalize_score(benchmark: str, task: str, score: float | np.ndarray | Sequence[float]) -> float | np.ndarray:
-    """Normalise raw returns of ``task`` as described in :data:`NORMALIZATION`."""
-    _check_benchmark(benchmark)
-    if benchmark == "atari":
-        return human_normalized_score(task, score)
+    """Normalise raw returns of ``task`` as described in :data:`NORMALIZATION` (with the
+    record's ``normaliser``: a function, a divisor, or None for raw returns)."""
+    normaliser = _check_benchmark(benchmark).normaliser
+    if normaliser is not None and not isinstance(normaliser, (int, float)):
+        return _registry.resolve(normaliser)(task, score)
     value = np.asarray(score, dtype=float)
-    if benchmark == "dmc":
-        value = value / DMC_MAX_RETURN
-    elif benchmark == "craftax":
-        value = value / CRAFTAX_MAX_REWARD
+    if normaliser is not None:
+        value = value / normaliser
     return float(value) if value.ndim == 0 else value
 
 
 def list_baselines(benchmark: str) -> list[str]:
     """Names of the published methods shipped for ``benchmark`` (sorted)."""
-    _check_benchmark(benchmark)
+    spec = _check_benchmark(benchmark)
+    if spec.baselines is None:
+        return []
     names = [
         s
         for s in _baseline_stems(benchmark)
         if s not in _REFERENCE_STEMS and s != _CRAFTAX_MULTI and not s.endswith(_CURVES_SUFFIX)
     ]
-    if benchmark == "craftax" and _CRAFTAX_MULTI in _baseline_stems(benchmark):
+    if spec.baselines == "curves" and _CRAFTAX_MULTI in _baseline_stems(benchmark):
         names.extend(_read_baseline_file(benchmark, _CRAFTAX_MULTI))
     return sorted(names, key=str.lower)
 
@@ -262,9 +251,11 @@ def _last_finite(values: np.ndarray) -> float | None:
     return float(values[finite[-1]]) if finite.size else None
 
 
-def _craftax_runs(name: str) -> list[Curve]:
-    if name in _baseline_stems("craftax"):
-        runs = _read_baseline_file("craftax", name)
+def _craftax_runs(benchmark: str, name: str) -> list[Curve]:
+    """The runs of a ``"curves"`` baseline (the Craftax layout: evaluation epochs of
+    :data:`CRAFTAX_STEPS_PER_EPOCH` steps, or curves spread over :data:`CRAFTAX_BUDGET`)."""
+    if name in _baseline_stems(benchmark):
+        runs = _read_baseline_file(benchmark, name)
         return [
             Curve(
                 env_steps=np.asarray(run["eval_epochs"], dtype=float) * CRAFTAX_STEPS_PER_EPOCH,
@@ -274,7 +265,7 @@ def _craftax_runs(name: str) -> list[Curve]:
         ]
     # The Craftax paper's curves carry no x axis: their points are taken to be
     # evenly spaced over the 1M-step budget, the last one at 1M.
-    runs = _read_baseline_file("craftax", _CRAFTAX_MULTI)[name]
+    runs = _read_baseline_file(benchmark, _CRAFTAX_MULTI)[name]
     curves = []
     for run in runs:
         returns = np.asarray([math.nan if v is None else v for v in run["scores"]], dtype=float)
@@ -292,13 +283,14 @@ def load_baseline(benchmark: str, name: str) -> MethodScores:
     """
     canonical = resolve_baseline(benchmark, name)
     scores = MethodScores(name=canonical, benchmark=benchmark, kind="published")
-    if benchmark == "craftax":
-        curves = _craftax_runs(canonical)
+    if _check_benchmark(benchmark).baselines == "curves":  # Craftax: curves of its one task
+        task = benchmark_tasks(benchmark)[0]
+        curves = _craftax_runs(benchmark, canonical)
         finals = [_last_finite(c.returns) for c in curves]
         kept = [(i, f, c) for i, (f, c) in enumerate(zip(finals, curves)) if f is not None]
-        scores.final[CRAFTAX_TASK] = [f for _, f, _ in kept]
-        scores.seeds[CRAFTAX_TASK] = [i for i, _, _ in kept]
-        scores.curves[CRAFTAX_TASK] = [c for _, _, c in kept]
+        scores.final[task] = [f for _, f, _ in kept]
+        scores.seeds[task] = [i for i, _, _ in kept]
+        scores.curves[task] = [c for _, _, c in kept]
         return scores
     data: Mapping[str, Sequence[float]] = _read_baseline_file(benchmark, canonical)
     for task, values in data.items():

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import lightning.pytorch as pl
 import torch
 
-from ..nn.controller import Controller, ControllerOutput
-from ..nn.imagination import Rollout, imagine
+from ..nn.controller import Controller
+from ..nn.imagination import Rollout, TokenWorld, imagine
+from ..nn.outputs import StepOutput
 from ..nn.tokenizers.actions import ActionTokenizer
 from ..nn.tokenizers.multimodal import MultiModalTokenizer
 from ..nn.world_model import WorldModel
@@ -32,47 +34,44 @@ class ImaginationConfig:
 
 
 class ControllerModule(pl.LightningModule):
-    """``tokenizer``, ``world_model`` and ``action_tokenizer`` are used, not owned."""
+    """Trains the controller on rollouts imagined in ``world`` (the tokenizer, the world
+    model and the action tokenizer: used, not owned). ``gather`` collects the
+    lambda-returns of all ranks (the agent's all-gather under DDP; default: none)."""
 
     def __init__(self, net: Controller, optim: OptimConfig, imagination: ImaginationConfig,
-                 tokenizer: MultiModalTokenizer, world_model: WorldModel, action_tokenizer: ActionTokenizer):
+                 tokenizer: MultiModalTokenizer, world_model: WorldModel, action_tokenizer: ActionTokenizer,
+                 gather: Callable[[torch.Tensor], torch.Tensor] | None = None):
         super().__init__()
         self.net = net
         self.optim = optim
         self.imagination = imagination
-        self._refs = (tokenizer, world_model, action_tokenizer)
+        self.world = TokenWorld(world_model, action_tokenizer, tokenizer)
+        self.gather = gather
 
     def rollout(self, batch: dict) -> Rollout:
-        tokenizer, world_model, action_tokenizer = self._refs
-        obs_tokens = tokenizer.encode(batch["obs"], batch.get("obs_tokens"))
-        actions = batch["actions"]
+        world_model = self.world.world_model
+        obs_tokens = self.world.encode(batch["obs"], batch.get("obs_tokens"))
         was_training = world_model.training
         world_model.eval()
         try:
-            return imagine(world_model, self.net, obs_tokens, action_tokenizer.encode(actions), actions, batch["mask"],
-                           action_tokenizer, self.imagination.horizon, world_model.cfg.context, tokenizer.codebook())
+            return imagine(self.world, self.net, obs_tokens, batch["actions"], batch["mask"], self.imagination.horizon)
         finally:
             world_model.train(was_training)
 
-    def compute_loss(self, batch: dict, critic_only: bool = False) -> tuple[ControllerOutput, Rollout]:
+    def compute_loss(self, batch: dict) -> StepOutput:
+        """The actor-critic loss on a rollout imagined from the batch's segments;
+        ``batch["critic_only"]``: the critic's loss alone (the warm-up epochs)."""
         ro = self.rollout(batch)
         w_int = self.imagination.reward_intrinsic if self.imagination.intrinsic else 0.0
         rewards = ro.rewards(self.imagination.reward_extrinsic, w_int)
-        out = self.net.loss(ro.logits, ro.actions, ro.value_logits, rewards, ro.dones, critic_only=critic_only,
-                            gather=self.gather_returns)
+        out = self.net.loss(ro.logits, ro.actions, ro.value_logits, rewards, ro.dones,
+                            critic_only=bool(batch.get("critic_only", False)), gather=self.gather)
         out.logs.update(intrinsic_reward=ro.intrinsic.mean(), extrinsic_reward=ro.extrinsic.mean(),
                         done_prob=ro.done_prob.mean())
-        return out, ro
-
-    def gather_returns(self, returns: torch.Tensor) -> torch.Tensor:
-        """All ranks' lambda-returns, so the return-percentile scale is the same everywhere."""
-        trainer = self._trainer
-        if trainer is None or trainer.world_size == 1:
-            return returns
-        return self.all_gather(returns.detach()).flatten(0, 1)
+        return out
 
     def training_step(self, batch: dict, batch_idx: int = 0):
-        out, _ = self.compute_loss(batch)
+        out = self.compute_loss(batch)
         self.log_dict({f"controller/{k}": v for k, v in out.logs.items()}, on_epoch=True, on_step=False)
         return out.loss
 

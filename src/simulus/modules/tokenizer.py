@@ -5,7 +5,7 @@ from __future__ import annotations
 import lightning.pytorch as pl
 import torch
 
-from ..nn.tokenizers.base import TokenizerOutput
+from ..nn.outputs import StepOutput
 from ..nn.tokenizers.multimodal import MultiModalTokenizer
 from .optim import OptimConfig, make_optimizer
 
@@ -18,7 +18,7 @@ class TokenizerModule(pl.LightningModule):
         # Tokenizer updates so far: the version of the replay buffer's cached image tokens.
         self.register_buffer("version", torch.zeros((), dtype=torch.long))
 
-    def compute_loss(self, batch: dict) -> TokenizerOutput:
+    def compute_loss(self, batch: dict) -> StepOutput:
         return self.net.loss(batch["obs"])
 
     def training_step(self, batch: dict, batch_idx: int = 0):

@@ -7,28 +7,27 @@ import torch
 
 from ..nn.tokenizers.actions import ActionTokenizer
 from ..nn.tokenizers.multimodal import MultiModalTokenizer
-from ..nn.world_model import WorldModel, WorldModelOutput
+from ..nn.imagination import TokenWorld
+from ..nn.outputs import StepOutput
+from ..nn.world_model import WorldModel
 from .optim import OptimConfig, make_optimizer
 
 
 class WorldModelModule(pl.LightningModule):
-    """``tokenizer`` and ``action_tokenizer`` are used, not owned (not submodules)."""
+    """Trains the world model on tokenized segments; the tokenizers are used, not owned."""
 
     def __init__(self, net: WorldModel, optim: OptimConfig, tokenizer: MultiModalTokenizer,
                  action_tokenizer: ActionTokenizer):
         super().__init__()
         self.net = net
         self.optim = optim
-        self._tok = (tokenizer, action_tokenizer)
+        self.world = TokenWorld(net, action_tokenizer, tokenizer)
 
-    def tokens(self, batch: dict) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        tokenizer, action_tokenizer = self._tok
-        return tokenizer.encode(batch["obs"], batch.get("obs_tokens")), action_tokenizer.encode(batch["actions"])
-
-    def compute_loss(self, batch: dict) -> WorldModelOutput:
-        obs_tokens, act_tokens = self.tokens(batch)
-        return self.net(obs_tokens, act_tokens, batch["rewards"], batch["terminated"], batch["mask"],
-                        self._tok[0].codebook())
+    def compute_loss(self, batch: dict) -> StepOutput:
+        """Losses on a batch of segments; ``per_sample_loss`` is each segment's priority (SPEC 5)."""
+        obs_tokens = self.world.encode(batch["obs"], batch.get("obs_tokens"))
+        return self.net(obs_tokens, self.world.action_tokens(batch["actions"]), batch["rewards"], batch["terminated"],
+                        batch["mask"], self.world.current_codebook())
 
     def training_step(self, batch: dict, batch_idx: int = 0):
         out = self.compute_loss(batch)

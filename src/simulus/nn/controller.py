@@ -14,11 +14,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
+from ..modalities import get_modality, modality_order
 from ..spec import ActionSpec
 from .hl_gauss import HLGaussConfig, make_regression
+from .outputs import StepOutput
 from .returns import lambda_returns
 
 
@@ -56,51 +57,44 @@ class ControllerConfig:
 
 @dataclass
 class ObsLayout:
-    """What the controller's encoders need: per kind, token count and vocab sizes;
-    for images the codebook dimension and latent grid side."""
+    """What the controller's encoders need: per kind, token count and vocab sizes, and
+    what its registry record's ``layout_info`` took from the tokenizer (``info``; images:
+    ``latent`` = (codebook dimension, latent grid side); vectors: ``levels``)."""
 
     tokens: dict[str, int]
     vocab: dict[str, tuple[int, ...]]
-    image_latent: tuple[int, int] | None = None  # (channels, side)
+    info: dict[str, dict] = field(default_factory=dict)
+
+    @property
+    def image_latent(self) -> tuple[int, int] | None:
+        """(channels, side) of the image-token latents, if there is an image."""
+        return self.info.get("image", {}).get("latent")
 
 
 class TokenEncoder(nn.Module):
-    def __init__(self, layout: ObsLayout, cfg: ControllerConfig, vector_levels: torch.Tensor | None):
+    """One encoder per modality, in the fixed modality order, built by its registry record
+    (``Modality.encoder``, :mod:`simulus.modalities`), registered as the attribute named
+    after its kind (``encoder.image``, ``encoder.categorical``, ...); their features are
+    concatenated. ``vector_levels`` (older callers) stands for the vector info's ``levels``."""
+
+    def __init__(self, layout: ObsLayout, cfg: ControllerConfig, vector_levels: torch.Tensor | None = None):
         super().__init__()
         self.layout = layout
+        info = dict(layout.info)
+        if vector_levels is not None:
+            info["vector"] = {**info.get("vector", {}), "levels": vector_levels}
+        self.kinds = tuple(kind for kind in modality_order() if kind in layout.tokens)
         width = 0
-        if "image" in layout.tokens:
-            ch, side = layout.image_latent
-            c1, c2 = cfg.image_channels
-            self.image = nn.Sequential(nn.Conv2d(ch, c1, 3, padding=1), nn.SiLU(), nn.Conv2d(c1, c2, 3, padding=1),
-                                       nn.SiLU(), nn.Flatten())
-            width += c2 * side * side
-        if "vector" in layout.tokens:
-            self.register_buffer("vector_levels", vector_levels.clone(), persistent=False)
-            width += layout.tokens["vector"]
-        if "categorical" in layout.tokens:
-            self.categorical = nn.Embedding(layout.vocab["categorical"][0], cfg.embed_dim)
-            width += layout.tokens["categorical"] * cfg.embed_dim
-        if "grid" in layout.tokens:
-            self.grid = nn.ModuleList(nn.Embedding(v, cfg.embed_dim) for v in layout.vocab["grid"])
-            width += layout.tokens["grid"] * cfg.embed_dim
+        for kind in self.kinds:
+            module, features = get_modality(kind).encoder(layout.tokens[kind], tuple(layout.vocab[kind]),
+                                                          info.get(kind, {}), cfg)
+            self.add_module(kind, module)
+            width += features
         self.out_features = width
 
     def forward(self, tokens: dict[str, torch.Tensor], codebook: torch.Tensor | None = None) -> torch.Tensor:
         """tokens (B, ...) per kind -> (B, features)."""
-        parts = []
-        if "image" in self.layout.tokens:
-            ch, side = self.layout.image_latent
-            lat = F.embedding(tokens["image"], codebook)  # (B, side*side, ch)
-            parts.append(self.image(lat.transpose(-1, -2).unflatten(-1, (side, side))))
-        if "vector" in self.layout.tokens:
-            parts.append(self.vector_levels[tokens["vector"]])
-        if "categorical" in self.layout.tokens:
-            parts.append(self.categorical(tokens["categorical"]).flatten(-2))
-        if "grid" in self.layout.tokens:
-            g = tokens["grid"]
-            parts.append(torch.stack([e(g[..., c]) for c, e in enumerate(self.grid)]).mean(0).flatten(-2))
-        return torch.cat(parts, -1)
+        return torch.cat([getattr(self, kind)(tokens[kind], codebook) for kind in self.kinds], -1)
 
 
 class RecurrentCore(nn.Module):
@@ -164,12 +158,6 @@ class ControllerState:
         return ControllerState([(h * k, c * k) for h, c in self.cores])
 
 
-@dataclass
-class ControllerOutput:
-    loss: torch.Tensor
-    logs: dict[str, torch.Tensor]
-
-
 class Controller(nn.Module):
     def __init__(self, layout: ObsLayout, action: ActionSpec, cfg: ControllerConfig | None = None,
                  vector_levels: torch.Tensor | None = None):
@@ -227,7 +215,7 @@ class Controller(nn.Module):
         return lp, ent
 
     def loss(self, logits: torch.Tensor, actions: torch.Tensor, value_logits: torch.Tensor, rewards: torch.Tensor,
-             dones: torch.Tensor, critic_only: bool = False, gather=None) -> ControllerOutput:
+             dones: torch.Tensor, critic_only: bool = False, gather=None) -> StepOutput:
         """Actor-critic loss over an imagined rollout.
 
         logits: (B, H, ...) policy logits at o_0..o_(H-1); actions: (B, H, ...) sampled
@@ -247,4 +235,4 @@ class Controller(nn.Module):
         loss = critic_loss if critic_only else critic_loss + actor_loss
         logs = {"critic_loss": critic_loss.detach(), "policy_loss": policy_loss.detach(), "entropy": entropy_mean.detach(),
                 "return_scale": scale.detach(), "lambda_return": returns.mean().detach(), "value": values.mean()}
-        return ControllerOutput(loss, logs)
+        return StepOutput(loss, logs)

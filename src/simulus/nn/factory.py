@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..modalities import get_modality
 from ..spec import ActionSpec, ObsSpec
 from .controller import Controller, ControllerConfig, ObsLayout
 from .tokenizers.actions import ActionTokenizer
@@ -19,10 +20,14 @@ class Networks:
     controller: Controller
 
 
+def layout_info(tokenizer: MultiModalTokenizer) -> dict[str, dict]:
+    """Per kind, what its registry record's ``layout_info`` takes from its built tokenizer
+    (``valid`` masks for the world-model heads, the controller encoders' ``info``)."""
+    return {kind: get_modality(kind).layout_info(tokenizer.tokenizers[kind]) for kind in tokenizer.kinds}
+
+
 def token_layout(tokenizer: MultiModalTokenizer, action_tokenizer: ActionTokenizer) -> TokenLayout:
-    valid = {}
-    if "categorical" in tokenizer.tokenizers:
-        valid["categorical"] = tokenizer.tokenizers["categorical"].valid
+    valid = {kind: info["valid"] for kind, info in layout_info(tokenizer).items() if info.get("valid") is not None}
     return TokenLayout(
         obs_tokens=tokenizer.tokens_per_modality,
         obs_vocab=tokenizer.vocab_sizes,
@@ -43,11 +48,5 @@ def build_networks(obs_spec: ObsSpec, action_spec: ActionSpec, tokenizer: Tokeni
                          f"world_model.retnet.d_model ({world_model.retnet.d_model})")
     act = ActionTokenizer(action_spec, controller.continuous_levels)
     wm = WorldModel(token_layout(tok, act), world_model)
-    image_latent = None
-    if tok.image is not None:
-        table = tok.image.embedding_table
-        side = int(round(tok.image.tokens_per_obs ** 0.5))
-        image_latent = (table.shape[1], side)
-    levels = tok.tokenizers["vector"].levels if "vector" in tok.tokenizers else None
-    layout = ObsLayout(tokens=tok.tokens_per_modality, vocab=tok.vocab_sizes, image_latent=image_latent)
-    return Networks(tok, act, wm, Controller(layout, action_spec, controller, levels))
+    layout = ObsLayout(tokens=tok.tokens_per_modality, vocab=tok.vocab_sizes, info=layout_info(tok))
+    return Networks(tok, act, wm, Controller(layout, action_spec, controller))

@@ -16,12 +16,70 @@ call predicts ``o_(t+1)``, ``r_t``, ``d_t`` and the ensemble disagreement.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable, Iterator
 
 import torch
 
 from .controller import Controller, ControllerState
 from .tokenizers.actions import ActionTokenizer
-from .world_model import WorldModel
+from .tokenizers.multimodal import MultiModalTokenizer
+from .world_model import WorldModel, WorldModelState, WorldModelStep
+
+
+class TokenWorld:
+    """The world model as an environment of tokens, for imagination, visualisation and
+    the modules that train on tokens: the observation tokenizer, the action tokenizer
+    and the world model, and the codebook they share (image tokens' embeddings).
+
+    :meth:`reset` binds the tokenizer's current codebook and primes the world model
+    with real blocks; :meth:`step` feeds one block and predicts the next observation;
+    :meth:`rollout` is the one loop of imagined steps."""
+
+    def __init__(self, world_model: WorldModel, action_tokenizer: ActionTokenizer,
+                 tokenizer: MultiModalTokenizer | None = None):
+        self.world_model = world_model
+        self.action_tokenizer = action_tokenizer
+        self.tokenizer = tokenizer
+        self.codebook: torch.Tensor | None = None
+        self.state: WorldModelState | None = None
+
+    def current_codebook(self) -> torch.Tensor | None:
+        return self.tokenizer.codebook() if self.tokenizer is not None else None
+
+    def encode(self, obs: dict[str, torch.Tensor], cached: dict[str, torch.Tensor] | None = None):
+        """Observations (B, T, ...) -> tokens (``cached``: tokens already known, e.g. images)."""
+        return self.tokenizer.encode(obs, cached)
+
+    def decode(self, tokens: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self.tokenizer.decode(tokens)
+
+    def action_tokens(self, actions: torch.Tensor) -> torch.Tensor:
+        return self.action_tokenizer.encode(actions)
+
+    def reset(self, obs_tokens: dict[str, torch.Tensor] | None = None,
+              action_tokens: torch.Tensor | None = None) -> None:
+        """Start a sequence: bind the current codebook, and feed the real blocks
+        ``(obs_tokens, action_tokens)`` (B, C, ...), if any, as context."""
+        self.codebook = self.current_codebook()
+        self.state = None
+        if action_tokens is not None and action_tokens.shape[1] > 0:
+            self.state = self.world_model.observe(None, obs_tokens, action_tokens, self.codebook)
+
+    def step(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor,
+             temperature: float = 1.0) -> WorldModelStep:
+        """Feed the block (o_t, a_t) (B, ...); predict o_(t+1), r_t, d_t and the disagreement."""
+        out = self.world_model.step(self.state, obs_tokens, action_tokens, self.codebook, temperature)
+        self.state = out.state
+        return out
+
+    def rollout(self, obs_tokens: dict[str, torch.Tensor], act: Callable[[int, dict[str, torch.Tensor]], torch.Tensor],
+                horizon: int) -> Iterator[WorldModelStep]:
+        """``horizon`` imagined steps from ``obs_tokens``: at step ``t`` the action tokens are
+        ``act(t, o_t)``, and each step's prediction is the next step's observation."""
+        for t in range(horizon):
+            out = self.step(obs_tokens, act(t, obs_tokens))
+            yield out
+            obs_tokens = out.obs_tokens
 
 
 @dataclass
@@ -51,28 +109,28 @@ def burn_in(controller: Controller, obs_tokens, actions, mask, codebook=None) ->
     return state
 
 
-def imagine(world_model: WorldModel, controller: Controller, obs_tokens: dict[str, torch.Tensor],
-            action_tokens: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor, action_tokenizer: ActionTokenizer,
-            horizon: int, context: int, codebook: torch.Tensor | None = None, temperature: float = 1.0) -> Rollout:
-    """obs_tokens (B, L, ...), action_tokens (B, L, K_act), actions (B, L, ...) as the
-    controller takes them (indices for discrete, values for continuous), mask (B, L)."""
+def imagine(world: TokenWorld, controller: Controller, obs_tokens: dict[str, torch.Tensor], actions: torch.Tensor,
+            mask: torch.Tensor, horizon: int, context: int | None = None, temperature: float = 1.0) -> Rollout:
+    """obs_tokens (B, L, ...), actions (B, L, ...) as the controller takes them (indices
+    for discrete, values for continuous), mask (B, L); ``context``: the world model's
+    (default: its config's)."""
+    context = world.world_model.cfg.context if context is None else context
     L = mask.shape[1]
     if L < context:
         raise ValueError(f"a segment of {L} steps cannot hold {context} context blocks")
     if mask.device.type == "cpu" and not bool(mask[:, L - context:].all()):  # a check that would sync a GPU
         raise ValueError("the world-model context steps of every segment must be real (mask 1)")
+    action_tokens = world.action_tokens(actions)
     with torch.no_grad():
+        ctx = slice(L - context, L - 1)
+        world.reset({k: v[:, ctx] for k, v in obs_tokens.items()}, action_tokens[:, ctx])
         state = burn_in(controller, {k: v[:, : L - 1] for k, v in obs_tokens.items()}, actions[:, : L - 1],
-                        mask[:, : L - 1], codebook)
-        wm_states, pos = None, 0
-        if context > 1:
-            ctx = slice(L - context, L - 1)
-            wm_states, pos = world_model.observe(None, 0, {k: v[:, ctx] for k, v in obs_tokens.items()},
-                                                 action_tokens[:, ctx], codebook)
-    obs = {k: v[:, L - 1] for k, v in obs_tokens.items()}
+                        mask[:, : L - 1], world.codebook)
     seq_obs, seq_act, seq_logits, seq_vlogits, ext, intr, dprob, dones = ([] for _ in range(8))
-    for _ in range(horizon):
-        state = controller.observe(state, obs, codebook)
+
+    def act(t: int, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        nonlocal state
+        state = controller.observe(state, obs, world.codebook)
         logits = controller.policy_logits(state)
         index = controller.distribution(logits, temperature).sample()
         seq_obs.append(obs)
@@ -80,15 +138,18 @@ def imagine(world_model: WorldModel, controller: Controller, obs_tokens: dict[st
         seq_vlogits.append(controller.value_logits(state))
         seq_act.append(index)
         state = controller.feed_action(state, controller.index_to_action(index))
-        wm_states, pos, obs, reward, done_p, jsd = world_model.step(wm_states, pos, obs, action_tokenizer.index_to_tokens(index), codebook)
-        ext.append(reward)
-        intr.append(jsd)
-        dprob.append(done_p)
-        dones.append(torch.bernoulli(done_p))
-    state = controller.observe(state, obs, codebook)
+        return world.action_tokenizer.index_to_tokens(index)
+
+    obs = {k: v[:, L - 1] for k, v in obs_tokens.items()}
+    for step in world.rollout(obs, act, horizon):
+        ext.append(step.reward)
+        intr.append(step.jsd)
+        dprob.append(step.done_prob)
+        dones.append(torch.bernoulli(step.done_prob))
+        obs = step.obs_tokens
+    state = controller.observe(state, obs, world.codebook)
     seq_obs.append(obs)
     seq_vlogits.append(controller.value_logits(state))
     stack = lambda xs: torch.stack(xs, 1)
     return Rollout({k: stack([o[k] for o in seq_obs]) for k in seq_obs[0]}, stack(seq_act), stack(seq_logits),
                    stack(seq_vlogits), stack(ext), stack(intr), stack(dprob), stack(dones))
-

@@ -18,7 +18,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..modalities import get_modality
 from .hl_gauss import HLGaussConfig, make_regression
+from .outputs import StepOutput
 from .retnet import RetNet, RetNetConfig
 
 
@@ -59,13 +61,6 @@ class TokenLayout:
         return self.tokens_per_obs + self.action_tokens
 
 
-@dataclass
-class WorldModelOutput:
-    loss: torch.Tensor
-    per_sample_loss: torch.Tensor  # (B,) obs CE + reward loss, for replay priorities
-    logs: dict[str, torch.Tensor]
-
-
 def _mlp_head(d: int, hidden: int, out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.SiLU(), nn.Linear(hidden, out))
 
@@ -95,12 +90,13 @@ class ObservationHeads(nn.Module):
 
 
 def observation_ce(logits: dict[str, list[torch.Tensor]], targets: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Cross-entropy per observation token (grid: summed over channels), averaged
-    over the observation's tokens: (...) with the leading shape of the targets."""
+    """Cross-entropy per observation token (multichannel kinds, grid: summed over
+    channels), averaged over the observation's tokens: (...) with the leading shape
+    of the targets."""
     total, count = 0.0, 0
     for kind, channels in logits.items():
         tgt = targets[kind]
-        if tgt.dim() == channels[0].dim() - 1:  # one channel: (..., tokens)
+        if not get_modality(kind).multichannel:  # one channel: (..., tokens)
             tgt = tgt.unsqueeze(-1)
         ce = sum(
             F.cross_entropy(lg.flatten(0, -2).float(), tgt[..., c].flatten(), reduction="none").view(tgt.shape[:-1])
@@ -113,8 +109,9 @@ def observation_ce(logits: dict[str, list[torch.Tensor]], targets: dict[str, tor
 
 def ensemble_jsd(member_logits: list[dict[str, list[torch.Tensor]]]) -> torch.Tensor:
     """Jensen-Shannon divergence ``H(mean p_i) - mean H(p_i)`` of the members'
-    next-token distributions, averaged over each modality's tokens (grid: summed
-    over channels) and summed over modalities: (...) leading shape."""
+    next-token distributions, averaged over each modality's tokens (summed over the
+    channels of the heads' per-channel logits: grid) and summed over modalities:
+    (...) leading shape."""
     total = 0.0
     for kind in member_logits[0]:
         per_token = 0.0
@@ -130,19 +127,21 @@ def ensemble_jsd(member_logits: list[dict[str, list[torch.Tensor]]]) -> torch.Te
 
 
 def sample_tokens(logits: dict[str, list[torch.Tensor]], temperature: float = 1.0) -> dict[str, torch.Tensor]:
+    """Tokens drawn from the heads' logits: (..., tokens), multichannel kinds (grid) (..., tokens, C)."""
     out = {}
     for kind, channels in logits.items():
         samples = [
             torch.distributions.Categorical(logits=lg.float() / temperature, validate_args=False).sample()
             for lg in channels
         ]
-        out[kind] = samples[0] if len(samples) == 1 and kind != "grid" else torch.stack(samples, -1)
+        out[kind] = torch.stack(samples, -1) if get_modality(kind).multichannel else samples[0]
     return out
 
 
 class MultiModalEmbedding(nn.Module):
-    """Per-modality embedding tables; image tokens use the tokenizer's codebook;
-    a grid cell is the mean of its channels' embeddings; then the action tokens."""
+    """One embedding per modality, built by its registry record (``Modality.embedding``,
+    :mod:`simulus.modalities`: image tokens use the tokenizer's codebook, passed at call
+    time; a grid cell is the mean of its channels' embeddings); then the action tokens."""
 
     def __init__(self, layout: TokenLayout, d: int):
         super().__init__()
@@ -150,29 +149,11 @@ class MultiModalEmbedding(nn.Module):
         self.d = d
         self.tables = nn.ModuleDict()
         for kind, vocab in layout.obs_vocab.items():
-            if kind == "image":
-                continue  # the codebook vectors are passed in at call time
-            if kind == "grid":
-                self.tables[kind] = nn.ModuleList(nn.Embedding(v, d) for v in vocab)
-            else:
-                self.tables[kind] = nn.Embedding(vocab[0], d)
+            self.tables[kind] = get_modality(kind).embedding(tuple(vocab), d)
         self.action = nn.Embedding(layout.action_vocab, d)
 
     def embed_obs(self, tokens: dict[str, torch.Tensor], codebook: torch.Tensor | None = None) -> torch.Tensor:
-        parts = []
-        for kind in self.layout.obs_tokens:
-            t = tokens[kind]
-            if kind == "image":
-                if codebook is None:
-                    raise ValueError("image tokens need the tokenizer's codebook as their embedding table")
-                if codebook.shape[1] != self.d:
-                    raise ValueError(f"codebook vectors are {codebook.shape[1]}-d, the world model is {self.d}-d")
-                parts.append(F.embedding(t, codebook))
-            elif kind == "grid":
-                parts.append(torch.stack([emb(t[..., c]) for c, emb in enumerate(self.tables[kind])]).mean(0))
-            else:
-                parts.append(self.tables[kind](t))
-        return torch.cat(parts, -2)
+        return torch.cat([self.tables[kind](tokens[kind], codebook) for kind in self.layout.obs_tokens], -2)
 
     def forward(self, obs_tokens, action_tokens, codebook=None) -> torch.Tensor:
         """(B, T, ...) tokens -> (B, T * K, d) block-interleaved embeddings."""
@@ -197,7 +178,7 @@ class WorldModel(nn.Module):
 
     # ------------------------------------------------------------------ training
     def forward(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor, rewards: torch.Tensor,
-                terminated: torch.Tensor, mask: torch.Tensor, codebook: torch.Tensor | None = None) -> WorldModelOutput:
+                terminated: torch.Tensor, mask: torch.Tensor, codebook: torch.Tensor | None = None) -> StepOutput:
         """Losses on a batch of segments: tokens (B, T, ...), rewards/terminated/mask (B, T)."""
         b, T = mask.shape
         x = self.embedding(obs_tokens, action_tokens, codebook)
@@ -243,29 +224,50 @@ class WorldModel(nn.Module):
             reward_mae = masked_mean((reward_pred - rewards.float()).abs(), mask)
         logs = {"obs_loss": obs_loss, "reward_loss": rew_loss, "termination_loss": ter_loss,
                 "ensemble_loss": ens_loss, "termination_acc": term_acc, "reward_mae": reward_mae}
-        return WorldModelOutput(obs_loss + rew_loss + ter_loss + ens_loss, per_sample.detach(), logs)
+        # per-sample loss (obs CE + reward loss): the replay priorities (SPEC 5)
+        return StepOutput(obs_loss + rew_loss + ter_loss + ens_loss, logs, per_sample.detach())
 
     # --------------------------------------------------------------- imagination
     @torch.no_grad()
-    def observe(self, states, start: int, obs_tokens, action_tokens, codebook=None):
-        """Feed real blocks (B, C, ...) without predicting; returns (states, next start)."""
+    def observe(self, state: "WorldModelState | None", obs_tokens, action_tokens, codebook=None) -> "WorldModelState":
+        """Feed real blocks (B, C, ...) without predicting (``state`` None: from the start)."""
         x = self.embedding(obs_tokens, action_tokens, codebook)
-        out = self.backbone(x, states, start=start, pop="none")
-        return out.states, start + x.shape[1]
+        retention, start = (None, 0) if state is None else (state.retention, state.position)
+        out = self.backbone(x, retention, start=start, pop="none")
+        return WorldModelState(out.states, start + x.shape[1])
 
     @torch.no_grad()
-    def step(self, states, start: int, obs_tokens, action_tokens, codebook=None, temperature: float = 1.0):
+    def step(self, state: "WorldModelState | None", obs_tokens, action_tokens, codebook=None,
+             temperature: float = 1.0) -> "WorldModelStep":
         """One imagination step: feed the block (o_t, a_t) (tokens (B, ...)), then one
-        POP call predicts o_(t+1), r_t, d_t and the ensemble disagreement.
-
-        Returns (states, next start, next obs tokens, reward, termination prob, jsd)."""
+        POP call predicts o_(t+1) (sampled), r_t, d_t and the ensemble disagreement."""
         x = self.embedding({k: v[:, None] for k, v in obs_tokens.items()}, action_tokens[:, None], codebook)
-        out = self.backbone(x, states, start=start, pop="last")
+        retention, start = (None, 0) if state is None else (state.retention, state.position)
+        out = self.backbone(x, retention, start=start, pop="last")
         pop = out.pop[:, 0]  # (B, K_obs, d)
         next_tokens = sample_tokens(self.obs_heads(pop), temperature)
         latent = pop[:, -1]
         reward = self.regression.predict(self.reward_head(latent))
         done_prob = self.termination_head(latent).float().softmax(-1)[:, 1]
         jsd = ensemble_jsd([head(pop) for head in self.ensemble])
-        return out.states, start + x.shape[1], next_tokens, reward, done_prob, jsd
+        return WorldModelStep(WorldModelState(out.states, start + x.shape[1]), next_tokens, reward, done_prob, jsd)
 
+
+@dataclass
+class WorldModelState:
+    """Where an imagined (or primed) sequence stands: the retention states and the
+    number of tokens fed so far."""
+
+    retention: list
+    position: int
+
+
+@dataclass
+class WorldModelStep:
+    """What one imagination step predicts, and the state after it."""
+
+    state: WorldModelState
+    obs_tokens: dict[str, torch.Tensor]  # sampled o_(t+1), (B, ...) per kind
+    reward: torch.Tensor  # (B,) predicted r_t
+    done_prob: torch.Tensor  # (B,) P(d_t)
+    jsd: torch.Tensor  # (B,) ensemble disagreement about o_(t+1): the intrinsic reward

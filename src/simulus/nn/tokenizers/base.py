@@ -2,18 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import torch
 from torch import nn
 
-
-@dataclass
-class TokenizerOutput:
-    """Result of a tokenizer training step: the loss to minimise and scalars to log."""
-
-    loss: torch.Tensor
-    logs: dict[str, torch.Tensor] = field(default_factory=dict)
+from ..outputs import StepOutput
 
 
 class ModalityTokenizer(nn.Module):
@@ -42,5 +34,5 @@ class ModalityTokenizer(nn.Module):
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
         raise NotImplementedError
 
-    def loss(self, x: torch.Tensor) -> TokenizerOutput:
+    def loss(self, x: torch.Tensor) -> StepOutput:
         raise TypeError(f"the {self.kind} tokenizer has nothing to train")

@@ -37,7 +37,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from simulus.nn.perceptual import LPIPS
-from simulus.nn.tokenizers.base import ModalityTokenizer, TokenizerOutput
+from simulus.nn.outputs import StepOutput
+from simulus.nn.tokenizers.base import ModalityTokenizer
 
 __all__ = [
     "ImageTokenizer",
@@ -395,7 +396,7 @@ class ImageTokenizer(ModalityTokenizer):
         vectors = F.embedding(tokens, self.codebook.weight)  # (*batch, h*w, D)
         return vectors.reshape(*batch_shape, s, s, -1).movedim(-1, -3).contiguous()
 
-    def loss(self, x: torch.Tensor) -> TokenizerOutput:
+    def loss(self, x: torch.Tensor) -> StepOutput:
         """Training loss on a batch of frames ``(*batch, H, W, 3)``.
 
         ``loss = MSE(x, x_hat) + ||sg(z) - e||^2 + commitment_weight ||z - sg(e)||^2
@@ -429,7 +430,7 @@ class ImageTokenizer(ModalityTokenizer):
                 "codebook_usage": (counts > 0).float().mean(),
                 "codebook_perplexity": entropy.exp(),
             }
-        return TokenizerOutput(loss=loss, logs=logs)
+        return StepOutput(loss=loss, logs=logs)
 
 
 # ---------------------------------------------------------------------- state-dict hooks

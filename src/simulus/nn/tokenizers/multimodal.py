@@ -9,10 +9,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from ...spec import MODALITY_ORDER, ModalitySpec, ObsSpec
-from .base import ModalityTokenizer, TokenizerOutput
-from .categorical import CategoricalTokenizer, GridTokenizer
-from .vector import VectorTokenizer
+from ...modalities import get_modality, modality_order
+from ...spec import ModalitySpec, ObsSpec
+from ..outputs import StepOutput
+from .base import ModalityTokenizer
 
 
 @dataclass
@@ -34,20 +34,9 @@ class TokenizerConfig:
 
 
 def build_modality_tokenizer(spec: ModalitySpec, cfg: TokenizerConfig) -> ModalityTokenizer:
-    if spec.kind == "image":
-        from .image import ImageTokenizer, ImageTokenizerConfig
-
-        image_cfg = ImageTokenizerConfig(**cfg.image)
-        if image_cfg.image_size != spec.shape[0] or spec.shape[0] != spec.shape[1]:
-            raise ValueError(f"image tokenizer is set for {image_cfg.image_size}px square frames, observations are {spec.shape}")
-        return ImageTokenizer(image_cfg)
-    if spec.kind == "vector":
-        return VectorTokenizer(spec.shape[0], cfg.vector_outer, cfg.vector_points_per_segment)
-    if spec.kind == "categorical":
-        return CategoricalTokenizer(spec.vocab)
-    if spec.kind == "grid":
-        return GridTokenizer(spec.shape, spec.vocab)
-    raise ValueError(f"no tokenizer for modality {spec.kind!r}")
+    """The tokenizer of one modality: its registry record's factory (``Modality.tokenizer``,
+    :mod:`simulus.modalities`)."""
+    return get_modality(spec.kind).tokenizer(spec, cfg)
 
 
 class MultiModalTokenizer(nn.Module):
@@ -62,7 +51,7 @@ class MultiModalTokenizer(nn.Module):
 
     @property
     def kinds(self) -> tuple[str, ...]:
-        return tuple(k for k in MODALITY_ORDER if k in self.tokenizers)
+        return tuple(k for k in modality_order() if k in self.tokenizers)
 
     @property
     def tokens_per_modality(self) -> dict[str, int]:
@@ -117,10 +106,10 @@ class MultiModalTokenizer(nn.Module):
     def decode(self, tokens: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return {k: self.tokenizers[k].decode(tokens[k]) for k in self.kinds}
 
-    def loss(self, obs: dict[str, torch.Tensor]) -> TokenizerOutput:
+    def loss(self, obs: dict[str, torch.Tensor]) -> StepOutput:
         """Sum of the trainable tokenizers' losses (only the image VQ-VAE learns)."""
         outs = {k: self.tokenizers[k].loss(obs[k]) for k in self.kinds if self.tokenizers[k].trainable}
         if not outs:
             raise TypeError("no modality of this observation has a trainable tokenizer")
         logs = {f"{k}/{name}": v for k, out in outs.items() for name, v in out.logs.items()}
-        return TokenizerOutput(sum(o.loss for o in outs.values()), logs)
+        return StepOutput(sum(o.loss for o in outs.values()), logs)
