@@ -23,7 +23,7 @@ import time
 import torch
 from _measure import instrument, machine_fraction, peaks, state_bytes
 
-from simulus.modules.optim import OptimConfig, make_optimizer
+from simulus.modules.optim import OptimConfig, activation_budget_bytes, make_optimizer, saved_activation_bytes
 from simulus.nn.retnet import RetNetConfig
 from simulus.nn.world_model import TokenLayout, WorldModel, WorldModelConfig
 
@@ -53,19 +53,39 @@ def make_batch(layout: TokenLayout, batch: int, blocks: int, d: int):
     return obs, acts, torch.randn(batch, blocks), torch.zeros(batch, blocks), torch.ones(batch, blocks), codebook
 
 
-def one_step(model, opt, batch, bf16: bool) -> None:
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        out = model(*batch)
+def one_step(model, opt, batch, bf16: bool, micro: int = 0) -> None:
+    """One update; ``micro`` < the batch: in micro-batches (WorldModel.accumulate)."""
     opt.zero_grad(set_to_none=True)
-    out.loss.backward()
+
+    def backward(loss):
+        with torch.autocast("cpu", enabled=False):
+            loss.backward()
+
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        if 0 < micro < batch[-2].shape[0]:
+            model.accumulate(*batch, micro, backward)
+            out = None
+        else:
+            out = model(*batch)
+    if out is not None:
+        out.loss.backward()
     opt.step()
 
 
-def time_steps(model, opt, batch, steps: int, bf16: bool) -> float:
+def auto_micro_batch(model, batch) -> tuple[int, int]:
+    """What WorldModelModule chooses with the default settings (optim.micro_batch 0): the
+    activation budget over the activations one segment saves. Returns (micro, bytes)."""
+    obs, acts, rewards, terminated, mask, codebook = batch
+    one = ({k: v[:1] for k, v in obs.items()}, acts[:1], rewards[:1], terminated[:1], mask[:1], codebook)
+    per_segment = max(1, saved_activation_bytes(lambda: model(*one), model))
+    return max(1, activation_budget_bytes(OptimConfig(), torch.device("cpu")) // per_segment), per_segment
+
+
+def time_steps(model, opt, batch, steps: int, bf16: bool, micro: int = 0) -> float:
     times = []
     for i in range(steps + 1):
         t0 = time.perf_counter()
-        one_step(model, opt, batch, bf16)
+        one_step(model, opt, batch, bf16, micro)
         if i:  # the first step warms up
             times.append(time.perf_counter() - t0)
     return sum(times) / len(times)
@@ -78,6 +98,9 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--chunk-blocks", type=int, default=1)
     p.add_argument("--batch", type=int, default=0, help="override the preset batch size")
+    p.add_argument("--micro-batch", type=int, default=0,
+                   help="segments per forward/backward pass (gradient accumulation); 0: the default settings' "
+                        "automatic choice (2 GB of saved activations on a CPU); -1: the whole batch at once")
     p.add_argument("--checkpointing", action="store_true",
                    help="activation checkpointing per layer (recompute in backward: less memory, more compute)")
     args = p.parse_args()
@@ -93,24 +116,28 @@ def main() -> None:
     opt = make_optimizer(model, OptimConfig(lr=2e-4, weight_decay=0.05, grad_clip=3.0, decay_matrices_only=True))
     data = make_batch(layout, batch, blocks, net_kw["d_model"])
     tokens = layout.tokens_per_block
+    micro, per_segment = auto_micro_batch(model, data) if args.micro_batch == 0 else (args.micro_batch, 0)
+    micro = batch if micro < 0 else min(micro, batch)
+    print(f"micro-batch {micro} of {batch}" + (f" (automatic: {per_segment / 2**20:.0f} MB of saved activations "
+                                              f"per segment)" if per_segment else ""))
     print(f"{args.benchmark}: {n_params:,} parameters, batch {batch} x {blocks} blocks x {tokens} tokens, "
           f"{torch.get_num_threads()} threads, chunk {args.chunk_blocks} blocks, "
           f"activation checkpointing {'on' if args.checkpointing else 'off'}")
     peak = peaks()
     print(f"matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
-    fp32 = time_steps(model, opt, data, args.steps, bf16=False)
+    fp32 = time_steps(model, opt, data, args.steps, bf16=False, micro=micro)
     print(f"fp32: {fp32:.2f} s/step")
-    bf16 = time_steps(model, opt, data, args.steps, bf16=True)
+    bf16 = time_steps(model, opt, data, args.steps, bf16=True, micro=micro)
     print(f"bf16 autocast: {bf16:.2f} s/step")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    counts = instrument(lambda: one_step(model, opt, data, bf16=False))
+    counts = instrument(lambda: one_step(model, opt, data, bf16=False, micro=micro))
     fraction = machine_fraction(counts, fp32, bf16, peak)
     fraction["resident_state_gb"] = round(state_bytes(model, optimizers=(opt,)) / 2**30, 3)
     print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {fraction['mfu_fp32']:.1%} fp32, "
           f"{fraction['mfu_bf16']:.1%} bf16; {counts['aten_ops_per_step']:,} aten ops, "
           f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
           f"{counts['peak_live_tensor_gb']:.2f} GB + {fraction['resident_state_gb']:.2f} GB state, peak RSS {rss:.2f} GB")
-    print(json.dumps({**fraction, "benchmark": args.benchmark, "parameters": n_params, "batch": batch, "blocks": blocks,
+    print(json.dumps({**fraction, "benchmark": args.benchmark, "parameters": n_params, "batch": batch, "micro_batch": micro, "blocks": blocks,
                       "tokens_per_block": tokens, "threads": torch.get_num_threads(), "chunk_blocks": args.chunk_blocks,
                       "activation_checkpointing": args.checkpointing, "fp32_s_per_step": round(fp32, 3), "bf16_s_per_step": round(bf16, 3), "peak_rss_gb": round(rss, 3)}))
 

@@ -140,3 +140,72 @@ def test_spec7_burn_in_feeds_actions():
     acts2[:, 1] = (acts2[:, 1] + 1) % 3
     s2 = burn_in(nets.controller, tokens, acts2, torch.ones(2, 4))
     assert not torch.allclose(s1.cores[0][0], s2.cores[0][0])
+
+
+@pytest.mark.parametrize("micro_batch", [1, 3, 7])
+def test_accumulated_micro_batches_equal_the_whole_batch(micro_batch):
+    """Gradient accumulation (issue 13): the world model's step in micro-batches gives the
+    whole batch's loss, logs, per-sample losses (priorities) and gradients, up to float
+    rounding (rtol 1e-5), with the ensemble members trained on the same rows."""
+    nets = _nets(context=2)
+    wm = nets.world_model
+    b, T = 7, 5
+    tokens, act_tok, _ = _batch(nets, b=b, T=T)
+    g = torch.Generator().manual_seed(3)
+    rewards, terminated = torch.randn(b, T, generator=g), torch.rand(b, T, generator=g) < 0.2
+    mask = torch.ones(b, T)
+    mask[0, :2] = 0  # a padded segment start
+    mask[3, :1] = 0
+
+    def grads():
+        out = {n: p.grad.clone() for n, p in wm.named_parameters() if p.grad is not None}
+        wm.zero_grad(set_to_none=True)
+        return out
+
+    torch.manual_seed(11)
+    whole = wm(tokens, act_tok, rewards, terminated, mask)
+    whole.loss.backward()
+    expected = grads()
+    torch.manual_seed(11)
+    parts = wm.accumulate(tokens, act_tok, rewards, terminated, mask, None, micro_batch, lambda loss: loss.backward())
+    got = grads()
+    torch.testing.assert_close(parts.loss, whole.loss.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(parts.per_sample_loss, whole.per_sample_loss, rtol=1e-5, atol=1e-6)
+    assert parts.logs.keys() == whole.logs.keys()
+    for k in whole.logs:
+        torch.testing.assert_close(parts.logs[k], whole.logs[k].detach(), rtol=1e-5, atol=1e-6, msg=k)
+    assert expected.keys() == got.keys() and any(n.startswith("ensemble.") for n in expected)
+    for n in expected:
+        torch.testing.assert_close(got[n], expected[n], rtol=1e-5, atol=1e-6, msg=n)
+
+
+def test_micro_batch_is_chosen_from_the_activation_budget_and_leaves_the_rngs_alone():
+    """optim.micro_batch 0 (issue 13): the activation budget over what one segment saves for
+    backward, measured once without changing any training draw."""
+    from simulus.modules.optim import OptimConfig, saved_activation_bytes
+    from simulus.modules.world_model import WorldModelModule
+
+    nets = _nets(context=2)
+    tokens, act_tok, acts = _batch(nets, b=6, T=5)
+    batch = {"obs": {"vector": torch.zeros(6, 5, 3), "categorical": torch.zeros(6, 5, 2, dtype=torch.long),
+                     "grid": torch.zeros(6, 5, 2, 2, 2, dtype=torch.long)},
+             "actions": acts, "rewards": torch.zeros(6, 5), "terminated": torch.zeros(6, 5), "mask": torch.ones(6, 5)}
+    module = WorldModelModule(nets.world_model, OptimConfig(), nets.tokenizer, nets.action_tokenizer)
+    inputs = module._inputs(batch)
+    seg = saved_activation_bytes(lambda: nets.world_model({k: v[:1] for k, v in inputs[0].items()}, inputs[1][:1],
+                                                          inputs[2][:1], inputs[3][:1], inputs[4][:1]),
+                                 nets.world_model)
+    assert seg > 0
+    for budget_segments, expected in ((3.5, 3), (0.2, 1), (100.0, 100)):
+        module = WorldModelModule(nets.world_model, OptimConfig(activation_budget_gb=budget_segments * seg / 2**30),
+                                  nets.tokenizer, nets.action_tokenizer)
+        torch.manual_seed(0)
+        assert module.micro_batch_for(inputs) == expected
+        after = torch.rand(3)
+        torch.manual_seed(0)
+        torch.testing.assert_close(after, torch.rand(3), rtol=0, atol=0)
+    fixed = WorldModelModule(nets.world_model, OptimConfig(micro_batch=2), nets.tokenizer, nets.action_tokenizer)
+    calls = []
+    fixed.net.accumulate = lambda *a: calls.append(a[6]) or type(nets.world_model).accumulate(fixed.net, *a)
+    out = fixed.backward_step(batch, lambda loss: loss.backward())
+    assert calls == [2] and out.per_sample_loss.shape == (6,)

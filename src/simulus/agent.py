@@ -274,11 +274,10 @@ class SimulusAgent(pl.LightningModule):
             batch["obs_tokens"] = {"image": self.replay.cached_tokens(
                 batch["frame_indices"].cpu().numpy(), int(self.tokenizer.version),
                 lambda frames: self.tokenizer.net.encode_images(frames.to(self.device))).to(self.device)}
-        out = module.compute_loss(batch)
         opts = self.optimizers()
         opt = (opts if isinstance(opts, list) else [opts])[self.active_phases.index(phase.name)]
         opt.zero_grad(set_to_none=True)
-        self.manual_backward(out.loss)
+        out = module.backward_step(batch, self.manual_backward)  # the loss, its gradients (micro-batched or not)
         grad_norm = self._grad_norm(opt)  # before clipping; reads the gradients only
         self.clip_gradients(opt, gradient_clip_val=module.optim.grad_clip, gradient_clip_algorithm="norm")
         opt.step()

@@ -8,8 +8,8 @@ the replay buffer's cached image tokens, and what follows its optimiser step
 epoch takes; :meth:`simulus.agent.SimulusAgent.training_step` runs one of them:
 
     phase = PHASES[step.phase]
-    out = module.compute_loss(batch)     # a StepOutput
-    optimiser step
+    zero_grad; out = module.backward_step(batch, backward)   # a StepOutput
+    clip, optimiser step
     phase.after_step(agent, batch, out)
 
 A new phase is one new row here, a ``PhaseConfig`` in the schedule, and the

@@ -70,6 +70,12 @@ class ControllerModule(pl.LightningModule):
                         done_prob=ro.done_prob.mean())
         return out
 
+    def backward_step(self, batch: dict, backward) -> StepOutput:
+        """The batch's losses, with ``backward`` called on the total (the whole batch at once)."""
+        out = self.compute_loss(batch)
+        backward(out.loss)
+        return out
+
     def training_step(self, batch: dict, batch_idx: int = 0):
         out = self.compute_loss(batch)
         self.log_dict({f"controller/{k}": v for k, v in out.logs.items()}, on_epoch=True, on_step=False)

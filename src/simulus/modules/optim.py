@@ -22,6 +22,13 @@ class OptimConfig:
     """Maximum global gradient norm per update (SPEC 1: 10, 3, 3)."""
     decay_matrices_only: bool = False
     """Decay weight matrices only, no biases, norms or embeddings (SPEC 1: the world model)."""
+    micro_batch: int = 0
+    """World model: segments per forward/backward pass inside one update (gradient accumulation: the same
+    update up to float rounding, with only one micro-batch's activations in memory). 0: as many as fit
+    ``activation_budget_gb``. The other modules take the whole batch at once."""
+    activation_budget_gb: float = 0.0
+    """Memory for one pass's saved activations when ``micro_batch`` is 0 (0: 2 GB on a CPU, a quarter of
+    the device's memory on a GPU)."""
 
 
 _NO_DECAY = (nn.Embedding, nn.LayerNorm, nn.GroupNorm, nn.BatchNorm1d, nn.BatchNorm2d)
@@ -49,3 +56,30 @@ def make_optimizer(module: nn.Module, cfg: OptimConfig) -> torch.optim.Optimizer
     floating = all(p.is_floating_point() for g in groups for p in g["params"])
     fused = floating and devices <= {"cpu", "cuda"}
     return torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas), fused=fused or None)
+
+
+def activation_budget_bytes(cfg: OptimConfig, device: torch.device) -> int:
+    """``cfg.activation_budget_gb`` in bytes, or the default for ``device``."""
+    if cfg.activation_budget_gb > 0:
+        return int(cfg.activation_budget_gb * 2**30)
+    if device.type == "cuda":
+        return torch.cuda.get_device_properties(device).total_memory // 4
+    return 2 * 2**30
+
+
+def saved_activation_bytes(fn, exclude: nn.Module) -> int:
+    """Bytes of the tensors autograd saves for backward while ``fn()`` runs (the activations
+    a backward pass needs), counting each storage once and leaving out ``exclude``'s
+    parameters and buffers (saved too, but not per sample)."""
+    skip = {t.untyped_storage().data_ptr() for t in [*exclude.parameters(), *exclude.buffers()]}
+    storages: dict[int, torch.UntypedStorage] = {}  # held until counted: no address is reused meanwhile
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        storage = t.untyped_storage()
+        if storage.data_ptr() not in skip:
+            storages[storage.data_ptr()] = storage
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        fn()
+    return sum(storage.nbytes() for storage in storages.values())

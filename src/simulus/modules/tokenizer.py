@@ -21,6 +21,12 @@ class TokenizerModule(pl.LightningModule):
     def compute_loss(self, batch: dict) -> StepOutput:
         return self.net.loss(batch["obs"])
 
+    def backward_step(self, batch: dict, backward) -> StepOutput:
+        """The batch's losses, with ``backward`` called on the total (the whole batch at once)."""
+        out = self.compute_loss(batch)
+        backward(out.loss)
+        return out
+
     def training_step(self, batch: dict, batch_idx: int = 0):
         """Standalone use (automatic optimisation) on batches of frames ``{"obs": ...}``."""
         out = self.compute_loss(batch)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import lightning.pytorch as pl
 import torch
 
@@ -10,7 +12,8 @@ from ..nn.tokenizers.multimodal import MultiModalTokenizer
 from ..nn.imagination import TokenWorld
 from ..nn.outputs import StepOutput
 from ..nn.world_model import WorldModel
-from .optim import OptimConfig, make_optimizer
+from ..rng import capture_rng, restore_rng
+from .optim import OptimConfig, activation_budget_bytes, make_optimizer, saved_activation_bytes
 
 
 class WorldModelModule(pl.LightningModule):
@@ -22,12 +25,46 @@ class WorldModelModule(pl.LightningModule):
         self.net = net
         self.optim = optim
         self.world = TokenWorld(net, action_tokenizer, tokenizer)
+        self._per_segment: dict[tuple, int | None] = {}  # activation bytes one segment saves, per shape
 
     def compute_loss(self, batch: dict) -> StepOutput:
         """Losses on a batch of segments; ``per_sample_loss`` is each segment's priority (SPEC 5)."""
+        return self.net(*self._inputs(batch))
+
+    def backward_step(self, batch: dict, backward: Callable[[torch.Tensor], None]) -> StepOutput:
+        """The batch's losses, with ``backward`` called on them: in micro-batches of
+        ``optim.micro_batch`` segments (0: as many as fit the activation budget) when
+        that is fewer than the batch, else on the whole batch (:meth:`WorldModel.accumulate`)."""
+        inputs = self._inputs(batch)
+        micro = self.micro_batch_for(inputs)
+        if micro >= inputs[-2].shape[0]:
+            out = self.net(*inputs)
+            backward(out.loss)
+            return out
+        return self.net.accumulate(*inputs, micro, backward)
+
+    def _inputs(self, batch: dict) -> tuple:
         obs_tokens = self.world.encode(batch["obs"], batch.get("obs_tokens"))
-        return self.net(obs_tokens, self.world.action_tokens(batch["actions"]), batch["rewards"], batch["terminated"],
-                        batch["mask"], self.world.current_codebook())
+        return (obs_tokens, self.world.action_tokens(batch["actions"]), batch["rewards"], batch["terminated"],
+                batch["mask"], self.world.current_codebook())
+
+    def micro_batch_for(self, inputs: tuple) -> int:
+        """Segments per pass: ``optim.micro_batch``, or, when 0, the activation budget over the
+        activations one segment saves (measured once per segment shape, on one segment,
+        with every RNG restored afterwards, so the measurement changes no training draw)."""
+        if self.optim.micro_batch > 0:
+            return self.optim.micro_batch
+        mask = inputs[-2]
+        key = (tuple(mask.shape[1:]), mask.device.type)
+        if self._per_segment.get(key) is None:
+            obs, actions, rewards, terminated, mask, codebook = inputs
+            one = ({k: v[:1] for k, v in obs.items()}, actions[:1], rewards[:1], terminated[:1], mask[:1], codebook)
+            saved = capture_rng()
+            try:
+                self._per_segment[key] = max(1, saved_activation_bytes(lambda: self.net(*one), self.net))
+            finally:
+                restore_rng(saved)
+        return max(1, activation_budget_bytes(self.optim, mask.device) // self._per_segment[key])
 
     def training_step(self, batch: dict, batch_idx: int = 0):
         out = self.compute_loss(batch)

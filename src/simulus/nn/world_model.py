@@ -13,6 +13,7 @@ observation loss skips ``j < context``) and, from its LAST output, the reward
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -178,8 +179,15 @@ class WorldModel(nn.Module):
 
     # ------------------------------------------------------------------ training
     def forward(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor, rewards: torch.Tensor,
-                terminated: torch.Tensor, mask: torch.Tensor, codebook: torch.Tensor | None = None) -> StepOutput:
-        """Losses on a batch of segments: tokens (B, T, ...), rewards/terminated/mask (B, T)."""
+                terminated: torch.Tensor, mask: torch.Tensor, codebook: torch.Tensor | None = None, *,
+                members: list[tuple[int, int, int]] | None = None,
+                totals: tuple[torch.Tensor, torch.Tensor] | None = None) -> StepOutput:
+        """Losses on a batch of segments: tokens (B, T, ...), rewards/terminated/mask (B, T).
+
+        ``members`` and ``totals`` make this one micro-batch of a larger batch
+        (:meth:`accumulate`): ensemble member ``m`` trains on rows ``start:stop`` of it for
+        each ``(m, start, stop)``, and the masked means divide by the whole batch's
+        ``(observation weight, step weight)``."""
         b, T = mask.shape
         x = self.embedding(obs_tokens, action_tokens, codebook)
         pop = self.backbone(x, pop="blocks").pop  # (B, T + 1, K_obs, d)
@@ -200,32 +208,76 @@ class WorldModel(nn.Module):
         # Row i belongs to member perm[i] % M for a random permutation perm: member m owns the
         # rows where perm takes the values m, m + M, ...: argsort(perm)[m::M], a size known
         # without reading the permutation back (no nonzero: no device sync).
-        n_members = len(self.ensemble)
-        where = torch.argsort(torch.randperm(b, device=mask.device))
         ens_ce = torch.zeros_like(obs_ce)
         feats = pop[:, :T].detach()
-        for m, head in enumerate(self.ensemble):
-            rows = where[m::n_members]
-            if rows.numel():
-                member_logits = head(feats[rows])
-                ens_ce[rows] = observation_ce(member_logits, {k: v[rows] for k, v in obs_tokens.items()})
+        if members is None:
+            n_members = len(self.ensemble)
+            where = torch.argsort(torch.randperm(b, device=mask.device))
+            for m, head in enumerate(self.ensemble):
+                rows = where[m::n_members]
+                if rows.numel():
+                    member_logits = head(feats[rows])
+                    ens_ce[rows] = observation_ce(member_logits, {k: v[rows] for k, v in obs_tokens.items()})
+        else:  # a micro-batch whose rows come grouped by member
+            for m, start, stop in members:
+                member_logits = self.ensemble[m](feats[start:stop])
+                ens_ce[start:stop] = observation_ce(member_logits, {k: v[start:stop] for k, v in obs_tokens.items()})
+        obs_total, step_total = (None, None) if totals is None else totals
 
-        def masked_mean(v, w):
-            return (v * w).sum() / w.sum().clamp_min(1.0)
+        def masked_mean(v, w, total=None):
+            return (v * w).sum() / (w.sum().clamp_min(1.0) if total is None else total)
 
-        obs_loss = masked_mean(obs_ce, obs_mask)
-        rew_loss = masked_mean(reward_loss, mask)
-        ter_loss = masked_mean(term_loss, mask)
-        ens_loss = masked_mean(ens_ce, obs_mask)
+        obs_loss = masked_mean(obs_ce, obs_mask, obs_total)
+        rew_loss = masked_mean(reward_loss, mask, step_total)
+        ter_loss = masked_mean(term_loss, mask, step_total)
+        ens_loss = masked_mean(ens_ce, obs_mask, obs_total)
         per_sample = (obs_ce * obs_mask).sum(1) / obs_mask.sum(1).clamp_min(1) + (reward_loss * mask).sum(1) / mask.sum(1).clamp_min(1)
         with torch.no_grad():
             reward_pred = self.regression.predict(self.reward_head(latent))
-            term_acc = masked_mean((term_logits.argmax(-1) == terminated.long()).float(), mask)
-            reward_mae = masked_mean((reward_pred - rewards.float()).abs(), mask)
+            term_acc = masked_mean((term_logits.argmax(-1) == terminated.long()).float(), mask, step_total)
+            reward_mae = masked_mean((reward_pred - rewards.float()).abs(), mask, step_total)
         logs = {"obs_loss": obs_loss, "reward_loss": rew_loss, "termination_loss": ter_loss,
                 "ensemble_loss": ens_loss, "termination_acc": term_acc, "reward_mae": reward_mae}
         # per-sample loss (obs CE + reward loss): the replay priorities (SPEC 5)
         return StepOutput(obs_loss + rew_loss + ter_loss + ens_loss, logs, per_sample.detach())
+
+    def accumulate(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor, rewards: torch.Tensor,
+                   terminated: torch.Tensor, mask: torch.Tensor, codebook: torch.Tensor | None, micro_batch: int,
+                   backward: Callable[[torch.Tensor], None]) -> StepOutput:
+        """:meth:`forward` on a batch in micro-batches of ``micro_batch`` segments, calling
+        ``backward`` on each micro-batch's loss as it goes (gradient accumulation): only one
+        micro-batch's activations are alive at a time. The gradients, the loss, the logs
+        and the per-sample losses are the whole batch's, up to float rounding (with dropout,
+        another draw of the dropout masks), and the ensemble members get the same rows.
+
+        Returns the (detached) loss and logs summed over the micro-batches."""
+        b = mask.shape[0]
+        n_members = len(self.ensemble)
+        # the rows of member m as forward() draws them (the same random draw), grouped by member
+        where = torch.argsort(torch.randperm(b, device=mask.device))
+        order = torch.cat([where[m::n_members] for m in range(n_members)])
+        sizes = [len(range(m, b, n_members)) for m in range(n_members)]
+        starts = [sum(sizes[:m]) for m in range(n_members)]
+        weights = mask.float()
+        obs_weights = weights.clone()
+        obs_weights[:, : self.cfg.context] = 0
+        totals = (obs_weights.sum().clamp_min(1.0), weights.sum().clamp_min(1.0))
+        loss = torch.zeros((), device=mask.device)
+        logs: dict[str, torch.Tensor] = {}
+        per_sample = torch.zeros(b, device=mask.device)
+        for lo in range(0, b, micro_batch):
+            hi = min(lo + micro_batch, b)
+            rows = order[lo:hi]
+            members = [(m, max(s, lo) - lo, min(s + n, hi) - lo) for m, (s, n) in enumerate(zip(starts, sizes))
+                       if max(s, lo) < min(s + n, hi)]
+            out = self({k: v[rows] for k, v in obs_tokens.items()}, action_tokens[rows], rewards[rows],
+                       terminated[rows], mask[rows], codebook, members=members, totals=totals)
+            backward(out.loss)
+            loss = loss + out.loss.detach()
+            for k, v in out.logs.items():
+                logs[k] = logs.get(k, 0.0) + v.detach()
+            per_sample = per_sample.index_copy(0, rows, out.per_sample_loss)
+        return StepOutput(loss, logs, per_sample)
 
     # --------------------------------------------------------------- imagination
     @torch.no_grad()
