@@ -3,9 +3,10 @@ source with ``ast`` (no import is executed, except in the runtime checks of the 
 
 Every ``import`` / ``from ... import`` statement is collected with its file and line,
 relative imports resolved to module names. An import inside a function (or under
-``if TYPE_CHECKING:`` or ``if __name__ == "__main__":``) is *lazy*: it runs only when called, so it does not count for
-import cycles nor for what importing a module costs, but it does count for the rules
-on what a layer may use at all (``simulus.nn``, ``simulus.envs``, ``simulus.data``).
+``if TYPE_CHECKING:`` or ``if __name__ == "__main__":``) is *lazy*: it does not run when
+the module is imported, so it does not count for import cycles nor for what importing a
+module costs, but it does count for the rules on what a layer may use at all
+(``simulus.nn``, ``simulus.envs``, ``simulus.data``).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ class Import:
     path: Path
     line: int
     target: str  # the module imported, absolute
-    lazy: bool  # inside a function or under `if TYPE_CHECKING:`
+    lazy: bool  # inside a function, under `if TYPE_CHECKING:` or `if __name__ == "__main__":`
     text: str  # the statement as written
 
     def where(self) -> str:

@@ -140,19 +140,18 @@ class ImageLoggingCallback(pl.Callback):
         from .rng import capture_rng, restore_rng
 
         step = env_step(trainer)
-        generator = dm.buffer.generator
-        saved, saved_buffer = capture_rng(), generator.get_state()
-        generator.manual_seed(epoch)  # this callback's own draws, reproducible per epoch
+        generator = torch.Generator().manual_seed(epoch)  # this callback's own draws, reproducible per epoch
+        saved = capture_rng()  # the open-loop rollout samples with the global generator
         try:
-            frames = dm.buffer.sample_frames(self.frames)["image"]
+            frames = dm.buffer.sample_frames(self.frames, generator=generator)["image"]
             experiment.add_image("tokenizer/reconstructions",
                                  frame_grid([frames, reconstruct(pl_module, frames)], labels=["real", "reconstructed"]),
                                  step)
             context = pl_module.world_model_cfg.context
-            seg = dm.buffer.sample_segments(self.rollouts, context + self.rollout_steps, prioritized=False)
+            seg = dm.buffer.sample_segments(self.rollouts, context + self.rollout_steps, prioritized=False,
+                                            generator=generator)
             predicted = open_loop_rollout(pl_module, seg["obs"], seg["actions"], context)["image"]
         finally:
-            generator.set_state(saved_buffer)
             restore_rng(saved)
         rows, labels = [], []
         for b in range(self.rollouts):

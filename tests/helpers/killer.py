@@ -40,7 +40,7 @@ def arm(moment: str, n: int, group: bool) -> None:
     elif moment == "wm_step":
         from simulus.modules.world_model import WorldModelModule
 
-        compute = WorldModelModule.compute_loss
+        compute = WorldModelModule.backward_step  # the loss and its gradients, before the optimiser step
         calls = [0]
 
         def compute_then_maybe_die(self, *args, **kwargs):
@@ -50,7 +50,7 @@ def arm(moment: str, n: int, group: bool) -> None:
                 die(group)
             return out
 
-        WorldModelModule.compute_loss = compute_then_maybe_die
+        WorldModelModule.backward_step = compute_then_maybe_die
     elif moment == "ckpt_write":
         import torch
 

@@ -208,34 +208,38 @@ class ReplayBuffer:
         return out
 
     # ---------------------------------------------------------------- samplers
-    def _randint(self, high: int, n: int) -> np.ndarray:
-        return torch.randint(0, high, (n,), generator=self.generator).numpy()
+    def _randint(self, high: int, n: int, generator: torch.Generator | None = None) -> np.ndarray:
+        return torch.randint(0, high, (n,), generator=generator or self.generator).numpy()
 
     def _require(self, n: int) -> None:
         if self.size == 0:
             raise RuntimeError("the replay buffer is empty: collect steps before sampling")
 
-    def sample_frames(self, n: int) -> dict[str, torch.Tensor]:
+    def sample_frames(self, n: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """``n`` stored frames drawn uniformly (``generator``: another than the buffer's own)."""
         self._require(n)
-        idx = self._randint(self.size, n)
+        idx = self._randint(self.size, n, generator)
         return {m: torch.from_numpy(np.asarray(self.data[f"obs/{m}"][idx])) for m in self.obs_spec.kinds}
 
-    def sample_starts(self, n: int, prioritized: bool | None = None) -> np.ndarray:
+    def sample_starts(self, n: int, prioritized: bool | None = None,
+                      generator: torch.Generator | None = None) -> np.ndarray:
         """Segment starts: ``alpha * n`` from softmax(priorities) without replacement,
         the rest uniform, shuffled (SPEC 5); uniform when prioritization is off."""
         self._require(n)
+        generator = generator or self.generator
         prioritized = self.priority.enabled if prioritized is None else prioritized
         n_prio = min(int(round(self.priority.alpha * n)), self.size) if prioritized else 0
         parts = []
         if n_prio:
             probs = torch.softmax(torch.from_numpy(self.data["priority"][: self.size]).double(), 0)
-            parts.append(torch.multinomial(probs, n_prio, replacement=False, generator=self.generator).numpy())
-        parts.append(self._randint(self.size, n - n_prio))
+            parts.append(torch.multinomial(probs, n_prio, replacement=False, generator=generator).numpy())
+        parts.append(self._randint(self.size, n - n_prio, generator))
         idx = np.concatenate(parts)
-        return idx[torch.randperm(n, generator=self.generator).numpy()]
+        return idx[torch.randperm(n, generator=generator).numpy()]
 
-    def sample_segments(self, n: int, length: int, prioritized: bool | None = None) -> dict[str, torch.Tensor]:
-        starts = self.sample_starts(n, prioritized)
+    def sample_segments(self, n: int, length: int, prioritized: bool | None = None,
+                        generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        starts = self.sample_starts(n, prioritized, generator)
         idx = starts[:, None] + np.arange(length)
         end = self._episode_end(starts)[:, None]
         mask = idx <= end

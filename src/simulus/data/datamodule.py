@@ -134,7 +134,7 @@ class PhaseBatches(IterableDataset):
         # Lightning starts this iterator before it advances ``current_epoch`` when it
         # resumes from a checkpoint, so the epoch comes from the DataModule's own
         # count of finished plans (saved in every checkpoint), not from the trainer.
-        plan = self.dm.start_epoch()
+        plan = self.dm.epoch_plan()
         for step in plan.steps:
             yield {"plan_step": asdict(step)}  # plain data: Lightning's batch handling copies it
         # every tag handed out: Lightning's prefetch gets here during the epoch's last
@@ -286,9 +286,6 @@ class ReplayDataModule(pl.LightningDataModule):
     def epoch_plan(self, epoch: int | None = None) -> EpochPlan:
         """The plan of epoch ``epoch`` (default: the next one, 0-based ``planned_epochs``)."""
         return self.schedule.plan(self.planned_epochs if epoch is None else epoch, self.tokenizer_trains)
-
-    def start_epoch(self) -> EpochPlan:
-        return self.epoch_plan()
 
     def on_before_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         if "plan_step" in batch:  # a step of the plan: its batch, drawn now (the schedule's sizes are global)

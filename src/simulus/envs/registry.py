@@ -19,6 +19,9 @@ from ..benchmarks import benchmark_of, env_kind  # noqa: F401 - benchmark_of: re
 from ..spec import ActionSpec, ObsSpec
 from .spaces import (CanonicalObservation, RescaleActions, ShiftDiscreteActions, action_spec_from_space,
                      obs_spec_from_space)
+from .smoke import register_smoke_envs
+
+register_smoke_envs()  # once, on import: the JAX-free multi-modal smoke env (simulus/MultiModalSmoke-v0)
 
 
 @dataclass
@@ -106,9 +109,6 @@ def _register_plugin_envs(env_id: str) -> None:
 
 def _gymnasium_env(env_id: str, observation: dict[str, Any] | None = None, pixels: dict[str, Any] | None = None,
                    **kwargs) -> gym.Env:
-    from .smoke import register_smoke_envs
-
-    register_smoke_envs()  # the JAX-free multi-modal smoke environment (simulus/MultiModalSmoke-v0)
     _register_plugin_envs(env_id)  # MiniGrid-*, BabyAI-*: registered by importing minigrid
     if env_id not in gym.registry:
         raise ValueError(
