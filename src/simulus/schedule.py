@@ -97,9 +97,13 @@ class PlanStep:
     "collect"``), or one update of a training phase on a batch of ``batch_size``."""
 
     phase: str
-    batch_size: int = 0  # global (all ranks together); training phases only
-    env_steps: int = 0  # global; collect only
-    critic_only: bool = False  # controller: the critic warm-up (DMC), no actor loss
+    """``collect`` or a training phase (a row of :data:`simulus.phases.PHASES`)."""
+    batch_size: int = 0
+    """Samples of one update, all ranks together (training phases)."""
+    env_steps: int = 0
+    """Real steps to collect, all ranks together (``collect``)."""
+    critic_only: bool = False
+    """Controller: the critic warm-up (DMC), no actor loss."""
 
 
 @dataclass(frozen=True)
