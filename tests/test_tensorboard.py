@@ -54,7 +54,7 @@ def test_fit_writes_scalars_against_env_steps_with_rates_times_lrs_and_grad_norm
 def test_grad_norm_is_the_total_norm_before_clipping_and_leaves_the_update_alone(tmp_path, monkeypatch):
     """Clipping to 1e-3 makes the clipped norm 1e-3: the logged norm must be the one
     ``clip_grad_norm_`` computed before it clipped, and the weights those of a run that
-    computes no norm."""
+    clips through Lightning's ``clip_gradients`` and logs no norm."""
     clip = ["--trainer.max_epochs", "1", "--model.optim.world_model.grad_clip", "0.001"]
     seen = []
     original = torch.nn.utils.clip_grad_norm_
@@ -74,7 +74,11 @@ def test_grad_norm_is_the_total_norm_before_clipping_and_leaves_the_update_alone
 
     from simulus.agent import SimulusAgent
 
-    monkeypatch.setattr(SimulusAgent, "_grad_norm", lambda self, opt: torch.zeros(()))
+    def lightning_clip(self, opt, max_norm):
+        self.clip_gradients(opt, gradient_clip_val=max_norm, gradient_clip_algorithm="norm")
+        return torch.zeros(())
+
+    monkeypatch.setattr(SimulusAgent, "_clip_gradients", lightning_clip)
     plain = fit_into(tmp_path / "b", "--data.env.id", "CartPole-v1", *clip)
     for (name, x), (_, y) in zip(cli.model.state_dict().items(), plain.model.state_dict().items()):
         torch.testing.assert_close(x, y, rtol=0, atol=0, msg=name)

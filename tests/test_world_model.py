@@ -209,3 +209,37 @@ def test_micro_batch_is_chosen_from_the_activation_budget_and_leaves_the_rngs_al
     fixed.net.accumulate = lambda *a: calls.append(a[6]) or type(nets.world_model).accumulate(fixed.net, *a)
     out = fixed.backward_step(batch, lambda loss: loss.backward())
     assert calls == [2] and out.per_sample_loss.shape == (6,)
+
+
+def test_bf16_autocast_world_model_loss_matches_fp32_within_2_percent():
+    """Precision (issue 13): under bf16 autocast (``trainer.precision: bf16-mixed``) the
+    world-model loss and priorities stay within 2% (relative) of fp32 on the same batch,
+    and the gradients point the same way (cosine > 0.99)."""
+    nets = _nets(context=2)
+    wm = nets.world_model
+    tokens, act_tok, _ = _batch(nets, b=6, T=5)
+    g = torch.Generator().manual_seed(4)
+    rewards, terminated, mask = torch.randn(6, 5, generator=g), torch.zeros(6, 5), torch.ones(6, 5)
+
+    def run(bf16):
+        wm.zero_grad(set_to_none=True)
+        torch.manual_seed(2)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = wm(tokens, act_tok, rewards, terminated, mask)
+        out.loss.backward()
+        grad = torch.cat([p.grad.flatten() for p in wm.parameters() if p.grad is not None])
+        return out, grad
+
+    full, g32 = run(False)
+    half, g16 = run(True)
+    torch.testing.assert_close(half.loss.float(), full.loss, rtol=0.02, atol=0.0)
+    torch.testing.assert_close(half.per_sample_loss.float(), full.per_sample_loss, rtol=0.02, atol=0.0)
+    assert torch.nn.functional.cosine_similarity(g16, g32, dim=0) > 0.99
+
+
+def test_a_bf16_mixed_fit_trains_every_phase(fit_tiny):
+    """``--trainer.precision bf16-mixed`` (Lightning's autocast) runs the whole loop on a CPU."""
+    cli = fit_tiny("--trainer.precision", "bf16-mixed", "--trainer.max_epochs", "1")
+    metrics = {k: float(v) for k, v in cli.trainer.callback_metrics.items()}
+    for phase in ("world_model", "controller"):
+        assert torch.isfinite(torch.tensor(metrics[f"{phase}/loss"])), phase

@@ -278,8 +278,7 @@ class SimulusAgent(pl.LightningModule):
         opt = (opts if isinstance(opts, list) else [opts])[self.active_phases.index(phase.name)]
         opt.zero_grad(set_to_none=True)
         out = module.backward_step(batch, self.manual_backward)  # the loss, its gradients (micro-batched or not)
-        grad_norm = self._grad_norm(opt)  # before clipping; reads the gradients only
-        self.clip_gradients(opt, gradient_clip_val=module.optim.grad_clip, gradient_clip_algorithm="norm")
+        grad_norm = self._clip_gradients(opt, module.optim.grad_clip)  # the norm before clipping
         opt.step()
         if phase.after_step is not None:
             phase.after_step(self, batch, out)
@@ -316,21 +315,20 @@ class SimulusAgent(pl.LightningModule):
         self.log(f"{phase}/lr", float(opt.optimizer.param_groups[0]["lr"]), on_step=False, on_epoch=True, batch_size=1,
                  sync_dist=sync)
 
-    def _grad_norm(self, opt) -> torch.Tensor:
-        """The total 2-norm of the optimiser's gradients before clipping: what
-        ``torch.nn.utils.clip_grad_norm_`` (Lightning's ``clip_gradients``) computes and
-        clips to, over the same parameters; under a 16-bit grad scaler, of the unscaled
-        gradients."""
-        grads = [p.grad for group in opt.optimizer.param_groups for p in group["params"] if p.grad is not None]
-        if not grads:
-            return torch.zeros((), device=self.device)
-        total = getattr(torch.nn.utils, "get_total_norm", None)
-        norm = (total(grads, 2.0) if total is not None
-                else torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.detach(), 2.0) for g in grads]), 2.0))
+    def _clip_gradients(self, opt, max_norm: float) -> torch.Tensor:
+        """Clip the optimiser's gradients to a total 2-norm of ``max_norm``; returns the norm
+        before clipping. This is ``torch.nn.utils.clip_grad_norm_`` over the optimiser's
+        parameters, as Lightning's ``clip_gradients`` does, which refuses fused optimisers
+        under any mixed precision although ``bf16-mixed`` has no grad scaler to unscale.
+        Under a 16-bit grad scaler, Lightning clips (it unscales first)."""
         scaler = getattr(self.trainer.precision_plugin, "scaler", None)
         if scaler is not None and scaler.is_enabled():
-            norm = norm / scaler.get_scale()
-        return norm.detach()
+            grads = [p.grad for group in opt.optimizer.param_groups for p in group["params"] if p.grad is not None]
+            norm = torch.nn.utils.get_total_norm(grads, 2.0) / scaler.get_scale() if grads else torch.zeros(())
+            self.clip_gradients(opt, gradient_clip_val=max_norm, gradient_clip_algorithm="norm")
+            return norm.detach()
+        params = [p for group in opt.optimizer.param_groups for p in group["params"]]
+        return torch.nn.utils.clip_grad_norm_(params, max_norm).detach()
 
     def _stage_phase_time(self, phase: str, count: int) -> None:
         """The epoch's wall time per phase, for the loggers that take staged metrics
