@@ -55,13 +55,10 @@ def phase_step(agent, dm, phase: str, batch_size: int, optimizers: dict) -> floa
     batch = dm.sample(PlanStep(phase, batch_size=batch_size))
     row, module = PHASES[phase], getattr(agent, phase)
     t0 = time.perf_counter()
-    if row.image_tokens and "image" in dm.obs_spec:
-        batch["obs_tokens"] = {"image": agent.replay.cached_tokens(
-            batch["frame_indices"].numpy(), int(agent.tokenizer.version), agent.tokenizer.net.encode_images)}
-    out = module.compute_loss(batch)
+    agent.add_cached_tokens(row, batch)
     opt = optimizers[phase]
     opt.zero_grad(set_to_none=True)
-    out.loss.backward()
+    out = module.backward_step(batch, lambda loss: loss.backward())  # micro-batched as in training
     torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], module.optim.grad_clip)
     opt.step()
     if row.after_step is not None:

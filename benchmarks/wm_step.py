@@ -23,7 +23,8 @@ import time
 import torch
 from _measure import instrument, machine_fraction, peaks, state_bytes
 
-from simulus.modules.optim import OptimConfig, activation_budget_bytes, make_optimizer, saved_activation_bytes
+from simulus.modules.optim import OptimConfig, activation_budget_bytes, make_optimizer
+from simulus.modules.world_model import segment_activation_bytes
 from simulus.nn.retnet import RetNetConfig
 from simulus.nn.world_model import TokenLayout, WorldModel, WorldModelConfig
 
@@ -75,9 +76,7 @@ def one_step(model, opt, batch, bf16: bool, micro: int = 0) -> None:
 def auto_micro_batch(model, batch) -> tuple[int, int]:
     """What WorldModelModule chooses with the default settings (optim.micro_batch 0): the
     activation budget over the activations one segment saves. Returns (micro, bytes)."""
-    obs, acts, rewards, terminated, mask, codebook = batch
-    one = ({k: v[:1] for k, v in obs.items()}, acts[:1], rewards[:1], terminated[:1], mask[:1], codebook)
-    per_segment = max(1, saved_activation_bytes(lambda: model(*one), model))
+    per_segment = segment_activation_bytes(model, batch)
     return max(1, activation_budget_bytes(OptimConfig(), torch.device("cpu")) // per_segment), per_segment
 
 

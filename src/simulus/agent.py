@@ -28,8 +28,8 @@ from .nn.tokenizers.multimodal import MultiModalTokenizer, TokenizerConfig
 from .nn.world_model import WorldModelConfig
 from .logger import PhaseTimer
 from .nn.outputs import StepOutput
-from .phases import PHASES, TRAINING_PHASES, Replay
-from .schedule import Schedule, SegmentLengths, segment_lengths
+from .phases import PHASES, TRAINING_PHASES, Phase, Replay
+from .schedule import Schedule
 from .spec import ActionSpec, ObsSpec
 
 
@@ -244,10 +244,6 @@ class SimulusAgent(pl.LightningModule):
     def configure_optimizers(self):
         return [getattr(self, p).configure_optimizers() for p in self.active_phases]
 
-    def segment_lengths(self) -> SegmentLengths:
-        """The segments this model trains on (``simulus fit`` links them to the DataModule)."""
-        return segment_lengths(self.world_model_cfg, self.imagination)
-
     def policy(self, temperature: float = 1.0, epsilon: float = 0.0, seed: int = 0) -> ActingPolicy:
         return ActingPolicy(self.tokenizer.net, self.controller.net, temperature, epsilon, seed)
 
@@ -270,10 +266,7 @@ class SimulusAgent(pl.LightningModule):
             self._stage_phase_time(phase.name, batch["steps"])
             return
         module = getattr(self, phase.module)
-        if phase.image_tokens and "image" in self.obs_spec:
-            batch["obs_tokens"] = {"image": self.replay.cached_tokens(
-                batch["frame_indices"].cpu().numpy(), int(self.tokenizer.version),
-                lambda frames: self.tokenizer.net.encode_images(frames.to(self.device))).to(self.device)}
+        self.add_cached_tokens(phase, batch)
         opts = self.optimizers()
         opt = (opts if isinstance(opts, list) else [opts])[self.active_phases.index(phase.name)]
         opt.zero_grad(set_to_none=True)
@@ -284,6 +277,14 @@ class SimulusAgent(pl.LightningModule):
             phase.after_step(self, batch, out)
         self._log_step(phase.name, out, grad_norm, opt)
         self._stage_phase_time(phase.name, 1)
+
+    def add_cached_tokens(self, phase: Phase, batch: dict) -> None:
+        """A phase that takes image observations as tokens gets them from the replay buffer's
+        cache (``batch["obs_tokens"]``), encoding only frames stale for this tokenizer version."""
+        if phase.image_tokens and "image" in self.obs_spec:
+            batch["obs_tokens"] = {"image": self.replay.cached_tokens(
+                batch["frame_indices"].cpu().numpy(), int(self.tokenizer.version),
+                lambda frames: self.tokenizer.net.encode_images(frames.to(self.device))).to(self.device)}
 
     def _log_collection(self, batch: dict) -> None:
         finished = batch["collected"]

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-import lightning.pytorch as pl
 import torch
 
 from ..nn.controller import Controller
@@ -14,7 +13,8 @@ from ..nn.outputs import StepOutput
 from ..nn.tokenizers.actions import ActionTokenizer
 from ..nn.tokenizers.multimodal import MultiModalTokenizer
 from ..nn.world_model import WorldModel
-from .optim import OptimConfig, make_optimizer
+from .base import PhaseModule
+from .optim import OptimConfig
 
 
 @dataclass
@@ -33,10 +33,12 @@ class ImaginationConfig:
     """False: the "no intrinsic reward" ablation."""
 
 
-class ControllerModule(pl.LightningModule):
+class ControllerModule(PhaseModule):
     """Trains the controller on rollouts imagined in ``world`` (the tokenizer, the world
     model and the action tokenizer: used, not owned). ``gather`` collects the
     lambda-returns of all ranks (the agent's all-gather under DDP; default: none)."""
+
+    phase = "controller"
 
     def __init__(self, net: Controller, optim: OptimConfig, imagination: ImaginationConfig,
                  tokenizer: MultiModalTokenizer, world_model: WorldModel, action_tokenizer: ActionTokenizer,
@@ -69,17 +71,3 @@ class ControllerModule(pl.LightningModule):
         out.logs.update(intrinsic_reward=ro.intrinsic.mean(), extrinsic_reward=ro.extrinsic.mean(),
                         done_prob=ro.done_prob.mean())
         return out
-
-    def backward_step(self, batch: dict, backward) -> StepOutput:
-        """The batch's losses, with ``backward`` called on the total (the whole batch at once)."""
-        out = self.compute_loss(batch)
-        backward(out.loss)
-        return out
-
-    def training_step(self, batch: dict, batch_idx: int = 0):
-        out = self.compute_loss(batch)
-        self.log_dict({f"controller/{k}": v for k, v in out.logs.items()}, on_epoch=True, on_step=False)
-        return out.loss
-
-    def configure_optimizers(self):
-        return make_optimizer(self.net, self.optim)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Callable
 
-import lightning.pytorch as pl
 import torch
 
 from ..nn.tokenizers.actions import ActionTokenizer
@@ -13,11 +12,14 @@ from ..nn.imagination import TokenWorld
 from ..nn.outputs import StepOutput
 from ..nn.world_model import WorldModel
 from ..rng import capture_rng, restore_rng
-from .optim import OptimConfig, activation_budget_bytes, make_optimizer, saved_activation_bytes
+from .base import PhaseModule
+from .optim import OptimConfig, activation_budget_bytes, saved_activation_bytes
 
 
-class WorldModelModule(pl.LightningModule):
+class WorldModelModule(PhaseModule):
     """Trains the world model on tokenized segments; the tokenizers are used, not owned."""
+
+    phase = "world_model"
 
     def __init__(self, net: WorldModel, optim: OptimConfig, tokenizer: MultiModalTokenizer,
                  action_tokenizer: ActionTokenizer):
@@ -50,26 +52,25 @@ class WorldModelModule(pl.LightningModule):
 
     def micro_batch_for(self, inputs: tuple) -> int:
         """Segments per pass: ``optim.micro_batch``, or, when 0, the activation budget over the
-        activations one segment saves (measured once per segment shape, on one segment,
-        with every RNG restored afterwards, so the measurement changes no training draw)."""
+        activations one segment saves (:func:`segment_activation_bytes`, measured once per
+        segment shape)."""
         if self.optim.micro_batch > 0:
             return self.optim.micro_batch
         mask = inputs[-2]
         key = (tuple(mask.shape[1:]), mask.device.type)
         if self._per_segment.get(key) is None:
-            obs, actions, rewards, terminated, mask, codebook = inputs
-            one = ({k: v[:1] for k, v in obs.items()}, actions[:1], rewards[:1], terminated[:1], mask[:1], codebook)
-            saved = capture_rng()
-            try:
-                self._per_segment[key] = max(1, saved_activation_bytes(lambda: self.net(*one), self.net))
-            finally:
-                restore_rng(saved)
+            self._per_segment[key] = segment_activation_bytes(self.net, inputs)
         return max(1, activation_budget_bytes(self.optim, mask.device) // self._per_segment[key])
 
-    def training_step(self, batch: dict, batch_idx: int = 0):
-        out = self.compute_loss(batch)
-        self.log_dict({f"world_model/{k}": v for k, v in out.logs.items()}, on_epoch=True, on_step=False)
-        return out.loss
 
-    def configure_optimizers(self):
-        return make_optimizer(self.net, self.optim)
+def segment_activation_bytes(net: WorldModel, inputs: tuple) -> int:
+    """What autograd saves for backward in ``net``'s forward on the first segment of
+    ``inputs`` (``net``'s arguments: obs tokens, action tokens, rewards, terminations, mask,
+    codebook), with every RNG restored afterwards, so the measurement changes no draw."""
+    obs, actions, rewards, terminated, mask, codebook = inputs
+    one = ({k: v[:1] for k, v in obs.items()}, actions[:1], rewards[:1], terminated[:1], mask[:1], codebook)
+    saved = capture_rng()
+    try:
+        return max(1, saved_activation_bytes(lambda: net(*one), net))
+    finally:
+        restore_rng(saved)
