@@ -134,3 +134,43 @@ def test_spec3_pop_tokens_are_causal_among_themselves():
         net2.prediction_tokens[2] += 1.0
     out2 = net2(x, pop="blocks").pop
     torch.testing.assert_close(out2[..., :2, :], out[..., :2, :], atol=0, rtol=0)
+
+
+def test_spec3_rotate_turns_each_pair_by_its_angle():
+    from simulus.nn.retnet import rotary_tables, rotate
+
+    x = torch.randn(3, 7, 8)
+    cos, signed_sin = rotary_tables(torch.arange(5, 12), 8, torch.float64)
+    angle = 1.0 / 10000.0 ** torch.linspace(0, 1, 4)
+    phase = torch.arange(5, 12)[:, None] * angle  # (N, pairs)
+    even, odd = x[..., 0::2], x[..., 1::2]
+    want = torch.stack((even * phase.cos() - odd * phase.sin(), odd * phase.cos() + even * phase.sin()), -1).flatten(-2)
+    assert torch.allclose(rotate(x, cos, signed_sin), want, atol=1e-12)
+
+
+def test_spec3_decay_tables_are_made_once_per_pass_and_shared_by_every_layer(monkeypatch):
+    """Every layer has the same decays: a forward pass builds each decay table once
+    (memoised in one DecayTables), whatever the number of layers, and the result
+    equals retention with tables made per call."""
+    from simulus.nn import retnet as rn
+
+    made = []
+    original = rn._powers
+    monkeypatch.setattr(rn, "_powers", lambda *a: made.append(1) or original(*a))
+    counts = {}
+    for layers in (1, 4):
+        torch.manual_seed(0)
+        net = RetNet(RetNetConfig(d_model=16, num_layers=layers, num_heads=2, dropout=0.0), 5, 4).eval()
+        made.clear()
+        net(torch.randn(2, 15, 16), pop="blocks")
+        counts[layers] = len(made)
+    assert counts[4] == counts[1] > 0
+
+    q, k, v = _qkv(n=23)
+    log_eta = retention_decays(5, (2, 8), 3).log()
+    shared = rn.DecayTables(log_eta)
+    first = retention_chunkwise(q, k, v, log_eta, 7, tables=shared)
+    again = retention_chunkwise(q, k, v, log_eta, 7, tables=shared)  # from the memo
+    alone = retention_chunkwise(q, k, v, log_eta, 7)
+    for a, b, c in zip(first, again, alone):
+        assert torch.equal(a, c) and torch.equal(b, c)

@@ -73,21 +73,24 @@ def retention_decays(tokens_per_block: int, decay_blocks: tuple[float, float], n
 
 
 def rotary_tables(positions: torch.Tensor, head_dim: int, dtype: torch.dtype, base: float = 10000.0):
-    """cos / sin tables of RetNet's "theta shift" (xPos without its scale) at integer
-    ``positions`` (any shape): (*positions.shape, head_dim) each. Computed once per
-    forward pass and shared by every layer."""
+    """Tables of RetNet's "theta shift" (xPos without its scale) at integer ``positions``
+    (any shape): ``cos`` and the pair-signed ``sin`` (``-sin`` at even, ``+sin`` at odd
+    indices, what :func:`rotate` multiplies the swapped pairs by), (*positions.shape,
+    head_dim) each. Computed once per forward pass and shared by every layer."""
     if head_dim % 2:
         raise ValueError(f"head dimension must be even for rotary positions, got {head_dim}")
     angle = 1.0 / base ** torch.linspace(0, 1, head_dim // 2, dtype=torch.float64, device=positions.device)
     phase = positions.to(torch.float64).unsqueeze(-1) * angle.repeat_interleave(2)
-    return phase.cos().to(dtype), phase.sin().to(dtype)
+    sign = torch.tensor([-1.0, 1.0], dtype=torch.float64, device=positions.device).repeat(head_dim // 2)
+    return phase.cos().to(dtype), (phase.sin() * sign).to(dtype)
 
 
-def rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate consecutive pairs (x_2i, x_2i+1) of the last dimension by the tabled angles."""
-    pairs = x.unflatten(-1, (-1, 2))
-    rotated = torch.stack((-pairs[..., 1], pairs[..., 0]), -1).flatten(-2)
-    return x * cos + rotated * sin
+def rotate(x: torch.Tensor, cos: torch.Tensor, signed_sin: torch.Tensor) -> torch.Tensor:
+    """Rotate consecutive pairs (x_2i, x_2i+1) of the last dimension by the tabled angles:
+    ``(x_2i cos - x_2i+1 sin, x_2i+1 cos + x_2i sin)``, as ``x cos + swap(x) signed_sin``
+    (one flip instead of two selects, a negation and a stack, forward and backward)."""
+    swapped = x.unflatten(-1, (-1, 2)).flip(-1).flatten(-2)
+    return x * cos + swapped * signed_sin
 
 
 # ------------------------------------------------------------------ retention algebra
@@ -106,6 +109,41 @@ def causal_decay_matrix(log_eta: torch.Tensor, length: int) -> torch.Tensor:
     return d * (diff >= 0)
 
 
+class DecayTables:
+    """The decay factors ``eta_h ** n`` of one forward pass, made once and shared by every
+    layer (all layers of a RetNet have the same decays): each table is built the first
+    time a layer asks for it and memoised by its name, lengths and dtype. The retention
+    functions make their own when given none."""
+
+    def __init__(self, log_eta: torch.Tensor):
+        self.log_eta = log_eta
+        self._memo: dict[tuple, torch.Tensor] = {}
+
+    def get(self, key: tuple, make) -> torch.Tensor:
+        table = self._memo.get(key)
+        if table is None:
+            table = self._memo[key] = make()
+        return table
+
+    def causal(self, length: int, dtype: torch.dtype) -> torch.Tensor:
+        """:func:`causal_decay_matrix` (H, L, L)."""
+        return self.get(("causal", length, dtype), lambda: causal_decay_matrix(self.log_eta, length).to(dtype))
+
+    def rising(self, length: int, dtype: torch.dtype) -> torch.Tensor:
+        """``xi[h, i] = eta_h^(i + 1)``, i < L: (H, L)."""
+        return self.get(("rising", length, dtype), lambda: _powers(
+            self.log_eta, torch.arange(1, length + 1, device=self.log_eta.device, dtype=self.log_eta.dtype)).to(dtype))
+
+    def falling(self, length: int, dtype: torch.dtype) -> torch.Tensor:
+        """``zeta[h, j] = eta_h^(L - 1 - j)``, j < L: (H, L)."""
+        return self.get(("falling", length, dtype), lambda: _powers(
+            self.log_eta, torch.arange(length - 1, -1, -1, device=self.log_eta.device, dtype=self.log_eta.dtype)).to(dtype))
+
+
+def _tables(log_eta: torch.Tensor, tables: DecayTables | None) -> DecayTables:
+    return DecayTables(log_eta) if tables is None else tables
+
+
 def retention_recurrent(q, k, v, log_eta, state=None):
     """Token-by-token retention. q, k, v: (B, H, N, d); returns (out, final state)."""
     b, h, n, dk = q.shape
@@ -118,7 +156,7 @@ def retention_recurrent(q, k, v, log_eta, state=None):
     return torch.stack(outs, 2), s
 
 
-def _segment_states(k, v, log_eta, length: int, state=None):
+def _segment_states(k, v, log_eta, length: int, state=None, tables: DecayTables | None = None):
     """States at the end of every length-``L`` segment of a sequence whose length is a
     multiple of L, plus the initial one: (B, H, n_seg + 1, dk, dv).
 
@@ -127,30 +165,36 @@ def _segment_states(k, v, log_eta, length: int, state=None):
     """
     b, h, n, dk = k.shape
     n_seg = n // length
-    pos = torch.arange(length, device=k.device, dtype=log_eta.dtype)
-    zeta = _powers(log_eta, length - 1 - pos).to(k.dtype)  # (H, L)
-    ks = (k * zeta.repeat(1, n_seg)[None, :, :, None]).unflatten(2, (n_seg, length))
+    tables = _tables(log_eta, tables)
+    zeta = tables.get(("zeta", length, n_seg, k.dtype), lambda: tables.falling(length, k.dtype).repeat(1, n_seg))
+    ks = (k * zeta[None, :, :, None]).unflatten(2, (n_seg, length))
     u = torch.einsum("bhcld,bhcle->bhcde", ks, v.unflatten(2, (n_seg, length)))
-    seg = torch.arange(1, n_seg + 1, device=k.device, dtype=log_eta.dtype)
-    diff = seg[:, None] - seg[None, :]
-    mix = (_powers(log_eta, length * diff.clamp_min(0)) * (diff >= 0)).to(k.dtype)  # (H, C, C)
-    states = torch.einsum("hcs,bhsde->bhcde", mix, u)
+
+    def seg():
+        return torch.arange(1, n_seg + 1, device=k.device, dtype=log_eta.dtype)
+
+    def mix():
+        diff = seg()[:, None] - seg()[None, :]
+        return (_powers(log_eta, length * diff.clamp_min(0)) * (diff >= 0)).to(k.dtype)  # (H, C, C)
+
+    states = torch.einsum("hcs,bhsde->bhcde", tables.get(("mix", length, n_seg, k.dtype), mix), u)
     if state is not None:
-        states = states + _powers(log_eta, length * seg).to(k.dtype)[None, :, :, None, None] * state[:, :, None]
+        carried = tables.get(("carried", length, n_seg, k.dtype), lambda: _powers(log_eta, length * seg()).to(k.dtype))
+        states = states + carried[None, :, :, None, None] * state[:, :, None]
         first = state[:, :, None]
     else:
         first = torch.zeros_like(states[:, :, :1])
     return torch.cat([first, states], 2)
 
 
-def block_states(k, v, log_eta, tokens_per_block: int, state=None):
+def block_states(k, v, log_eta, tokens_per_block: int, state=None, tables: DecayTables | None = None):
     """State after every block (index 0 = the state carried in): (B, H, T + 1, dk, dv)."""
     if k.shape[2] % tokens_per_block:
         raise ValueError(f"sequence of {k.shape[2]} tokens is not a whole number of {tokens_per_block}-token blocks")
-    return _segment_states(k, v, log_eta, tokens_per_block, state)
+    return _segment_states(k, v, log_eta, tokens_per_block, state, tables)
 
 
-def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None):
+def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None, tables: DecayTables | None = None):
     """Chunkwise retention, any chunk length. Returns (out (B, H, N, dv), final state)."""
     b, h, n, dk = q.shape
     chunk = min(chunk, n)  # a short input (one imagination block) is one chunk, not a padded one
@@ -158,36 +202,33 @@ def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None):
     pad = n_chunks * chunk - n
     if pad:
         q, k, v = (F.pad(t, (0, 0, 0, pad)) for t in (q, k, v))
-    starts = _segment_states(k, v, log_eta, chunk, state)  # (B, H, nC + 1, dk, dv); zero-padded k, v add nothing
+    tables = _tables(log_eta, tables)
+    starts = _segment_states(k, v, log_eta, chunk, state, tables)  # (B, H, nC + 1, dk, dv); zero-padded k, v add nothing
     qc, kc, vc = (t.unflatten(2, (n_chunks, chunk)) for t in (q, k, v))
-    decay = causal_decay_matrix(log_eta, chunk).to(q.dtype)  # (H, L, L)
-    intra = (qc @ kc.transpose(-1, -2)) * decay[None, :, None]
+    intra = (qc @ kc.transpose(-1, -2)) * tables.causal(chunk, q.dtype)[None, :, None]
     out = intra @ vc
-    xi = _powers(log_eta, torch.arange(1, chunk + 1, device=q.device, dtype=log_eta.dtype)).to(q.dtype)
-    out = out + (qc @ starts[:, :, :-1]) * xi[None, :, None, :, None]
+    out = out + (qc @ starts[:, :, :-1]) * tables.rising(chunk, q.dtype)[None, :, None, :, None]
     out = out.flatten(2, 3)[:, :, :n]
     # The final state: padded tokens decay the last chunk's state, so take the
     # state at the start of the last chunk and add its real tokens only.
     real = chunk - pad
     last_start = starts[:, :, -2]
-    zeta = _powers(log_eta, torch.arange(real - 1, -1, -1, device=q.device, dtype=log_eta.dtype)).to(q.dtype)
-    tail_k = kc[:, :, -1, :real] * zeta[None, :, :, None]
-    final = _powers(log_eta, torch.tensor(float(real), dtype=log_eta.dtype)).to(q.dtype)[None, :, None, None] * last_start
+    tail_k = kc[:, :, -1, :real] * tables.falling(real, q.dtype)[None, :, :, None]
+    final = tables.rising(real, q.dtype)[:, real - 1][None, :, None, None] * last_start
     final = final + tail_k.transpose(-1, -2) @ vc[:, :, -1, :real]
     return out, final
 
 
-def retention_on_states(q, k, v, log_eta, states):
+def retention_on_states(q, k, v, log_eta, states, tables: DecayTables | None = None):
     """POP: ``P`` independent chunks, chunk ``p`` starting from ``states[:, :, p]``.
 
     q, k, v: (B, H, P, L, d); states: (B, H, P, dk, dv). No state is returned:
     prediction tokens never update it.
     """
     length = q.shape[3]
-    decay = causal_decay_matrix(log_eta, length).to(q.dtype)
-    out = ((q @ k.transpose(-1, -2)) * decay[None, :, None]) @ v
-    xi = _powers(log_eta, torch.arange(1, length + 1, device=q.device, dtype=log_eta.dtype)).to(q.dtype)
-    return out + (q @ states) * xi[None, :, None, :, None]
+    tables = _tables(log_eta, tables)
+    out = ((q @ k.transpose(-1, -2)) * tables.causal(length, q.dtype)[None, :, None]) @ v
+    return out + (q @ states) * tables.rising(length, q.dtype)[None, :, None, :, None]
 
 
 # ----------------------------------------------------------------------------- layers
@@ -226,34 +267,36 @@ class MultiScaleRetention(nn.Module):
         lead = x.dim() - 2
         qkv = self.qkv_proj(x).unflatten(-1, (3, self.num_heads, self.head_dim))  # (*lead, N, 3, H, dh)
         qkv = qkv.permute(lead + 1, *range(lead), lead + 2, lead, lead + 3).contiguous()  # (3, *lead, H, N, dh)
-        cos, sin = rot
-        qk = rotate(qkv[:2], cos, sin)
-        return qk[0], qk[1] * self.scale, qkv[2]
+        q, k = rotate(qkv[:2], *rot).unbind(0)
+        return q, k * self.scale, qkv[2]
 
     def _finish(self, x, o):
         o = self.head_norm(o).transpose(-2, -3).flatten(-2)  # (*lead, N, d)
         return self.out_proj(F.silu(self.g_proj(x)) * o)
 
     def forward(self, x, rot, state=None, chunk: int | None = None, tokens_per_block: int | None = None,
-                pop_x=None, pop_rot=None, pop_on: Literal["blocks", "last"] = "blocks", recurrent: bool = False):
+                pop_x=None, pop_rot=None, pop_on: Literal["blocks", "last"] = "blocks", recurrent: bool = False,
+                tables: DecayTables | None = None):
         """x: (B, N, d) real tokens, ``rot`` their rotary tables. Returns (out, final
         state, pop_out). ``pop_x`` (B, P, K_obs, d) are prediction tokens run on the
         block states (``pop_on="blocks"``: P = T + 1 states S_0..S_T) or on the final
-        state only (``"last"``: P = 1), with rotary tables ``pop_rot`` (P, 1, K_obs, dh)."""
+        state only (``"last"``: P = 1), with rotary tables ``pop_rot`` (P, 1, K_obs, dh).
+        ``tables``: the pass's decay tables, shared with the other layers."""
+        tables = _tables(self.log_eta, tables)
         q, k, v = self._qkv(x, rot)
         if recurrent:
             o, final = retention_recurrent(q, k, v, self.log_eta, state)
         else:
-            o, final = retention_chunkwise(q, k, v, self.log_eta, chunk or x.shape[1], state)
+            o, final = retention_chunkwise(q, k, v, self.log_eta, chunk or x.shape[1], state, tables)
         pop_out = None
         if pop_x is not None:
             if pop_on == "blocks":
-                states = block_states(k, v, self.log_eta, tokens_per_block, state)
+                states = block_states(k, v, self.log_eta, tokens_per_block, state, tables)
             else:
                 states = final[:, :, None]
             qp, kp, vp = self._qkv(pop_x, pop_rot)  # (B, P, H, Ko, dh)
             qp, kp, vp = (t.transpose(1, 2) for t in (qp, kp, vp))  # (B, H, P, Ko, dh)
-            op = retention_on_states(qp, kp, vp, self.log_eta, states).transpose(1, 2)  # (B, P, H, Ko, dh)
+            op = retention_on_states(qp, kp, vp, self.log_eta, states, tables).transpose(1, 2)  # (B, P, H, Ko, dh)
             pop_out = self._finish(pop_x, op)
         return self._finish(x, o), final, pop_out
 
@@ -330,7 +373,8 @@ class RetNet(nn.Module):
             pop_rot = rotary_tables(pop_positions[:, None], dh, x.dtype)  # (P, 1, K_obs, dh)
             pop_x = self.prediction_tokens.expand(b, block_ids.numel(), -1, -1)
         kw = dict(chunk=chunk_tokens or self.cfg.chunk_blocks * K, tokens_per_block=K,
-                  pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent, pop_rot=pop_rot)
+                  pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent, pop_rot=pop_rot,
+                  tables=DecayTables(self.layers[0].retention.log_eta))  # every layer has the same decays
         checkpoint = self.cfg.activation_checkpointing and self.training and torch.is_grad_enabled()
         new_states = []
         for i, layer in enumerate(self.layers):
