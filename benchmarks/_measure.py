@@ -8,6 +8,11 @@
   step), aten ops, host-sync ops, and the peak of live tensor bytes the step allocates;
 * :func:`mfu`: FLOPs / time / peak.
 
+Of the aten ops, the views (``view``, ``t``, ``permute``, ``expand``, ``select``,
+``detach``, ... and ``_unsafe_view``: an output that aliases an input) change only
+tensor metadata and launch no kernel on a GPU; ``kernel_ops_per_step`` counts the
+others, the ones that compute or copy.
+
 A host-sync op is one whose result the host must wait for: a value read back
 (``aten._local_scalar_dense``, behind ``.item()`` / ``bool(tensor)``) or an op whose
 output shape depends on the data (``nonzero`` and its users). On a GPU each of them
@@ -31,6 +36,8 @@ import torch
 from torch.utils import flop_counter
 from torch.utils._python_dispatch import TorchDispatchMode
 
+METADATA_ONLY = {"_unsafe_view", "lift_fresh"}  # alias their input, but are not flagged as views
+
 SYNC_OPS = {"_local_scalar_dense", "nonzero", "nonzero_static", "masked_select", "unique", "_unique", "_unique2",
             "unique_consecutive", "unique_dim", "repeat_interleave", "bincount", "histc", "equal", "is_nonzero"}
 
@@ -53,6 +60,7 @@ class OpCounter(TorchDispatchMode):
     def __init__(self):
         super().__init__()
         self.ops = 0
+        self.view_ops = 0
         self.flops = 0
         self.sync_ops = 0
         self.sync_names: dict[str, int] = {}
@@ -86,10 +94,12 @@ class OpCounter(TorchDispatchMode):
         kwargs = kwargs or {}
         out = func(*args, **kwargs)
         self.ops += 1
+        name = func.__name__.split(".")[0]
+        if func.is_view or name in METADATA_ONLY:
+            self.view_ops += 1
         count = flop_counter.flop_registry.get(func._overloadpacket)
         if count is not None:
             self.flops += int(count(*args, **kwargs, out_val=out))
-        name = func.__name__.split(".")[0]
         if name in SYNC_OPS:
             self.sync_ops += 1
             self.sync_names[name] = self.sync_names.get(name, 0) + 1
@@ -118,7 +128,7 @@ def instrument(step: Callable[[], object]) -> dict:
     ops = OpCounter()
     with ops:
         step()
-    return {"flops_per_step": ops.flops, "aten_ops_per_step": ops.ops,
+    return {"flops_per_step": ops.flops, "aten_ops_per_step": ops.ops, "kernel_ops_per_step": ops.ops - ops.view_ops,
             "sync_ops_per_step": ops.sync_ops, "sync_ops": ops.sync_names,
             "peak_live_tensor_gb": round(ops.peak / 2**30, 3)}
 

@@ -14,7 +14,7 @@ Prints readable lines and, as the LAST line, one JSON object with
 ``fp32_s_per_step``, ``bf16_s_per_step``, ``peak_rss_gb``, the share of the
 step spent tokenizing and imagining, and the fraction of the machine the step
 uses (``_measure.py``): ``flops_per_step``, ``matmul_peak_*_gflops``, ``mfu_fp32`` /
-``mfu_bf16``, ``aten_ops_per_step``, ``sync_ops_per_step``, ``peak_live_tensor_gb``.
+``mfu_bf16``, ``aten_ops_per_step`` (``kernel_ops_per_step`` of them not views), ``sync_ops_per_step``, ``peak_live_tensor_gb``.
 """
 
 from __future__ import annotations
@@ -117,7 +117,8 @@ def main() -> None:
     counts = instrument(lambda: one(False))
     fraction = machine_fraction(counts, results["fp32"], results["bf16"], peak)
     print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {fraction['mfu_fp32']:.1%} fp32, "
-          f"{fraction['mfu_bf16']:.1%} bf16; {counts['aten_ops_per_step']:,} aten ops, "
+          f"{fraction['mfu_bf16']:.1%} bf16; {counts['aten_ops_per_step']:,} aten ops ("
+          f"{counts['kernel_ops_per_step']:,} not views), "
           f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
           f"{counts['peak_live_tensor_gb']:.2f} GB")
     print(json.dumps({**fraction, "benchmark": "controller_step", "cached_tokens": args.cached_tokens, "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,

@@ -17,7 +17,7 @@ warm-up step), the matching ``*_min_s_per_step`` (fastest step: less sensitive
 to other processes on a shared machine), ``peak_rss_gb`` and the settings used,
 plus the fraction of the machine the step without LPIPS uses (``_measure.py``):
 ``flops_per_step``, ``matmul_peak_fp32_gflops`` / ``matmul_peak_bf16_gflops``,
-``mfu_fp32`` / ``mfu_bf16``, ``aten_ops_per_step``, ``sync_ops_per_step`` and
+``mfu_fp32`` / ``mfu_bf16``, ``aten_ops_per_step`` (``kernel_ops_per_step`` of them not views), ``sync_ops_per_step`` and
 ``peak_live_tensor_gb``.
 """
 
@@ -115,7 +115,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  {name:16s} {mean:7.3f} s/step  (steps: {shown}; loss {loss:.4f})", flush=True)
     result.update(machine_fraction(counted, float(result["fp32_s_per_step"]), float(result["bf16_s_per_step"]), peak))
     print(f"  {counted['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {result['mfu_fp32']:.1%} fp32, "
-          f"{result['mfu_bf16']:.1%} bf16; {counted['aten_ops_per_step']:,} aten ops, "
+          f"{result['mfu_bf16']:.1%} bf16; {counted['aten_ops_per_step']:,} aten ops ("
+          f"{counted['kernel_ops_per_step']:,} not views), "
           f"{counted['sync_ops_per_step']} host syncs; live tensors peak {counted['peak_live_tensor_gb']:.2f} GB")
     result.update(
         peak_rss_gb=round(_peak_rss_gb(), 3),

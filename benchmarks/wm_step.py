@@ -8,7 +8,7 @@ Prints readable lines, then as the LAST line one JSON object with
 ``fp32_s_per_step``, ``bf16_s_per_step``, ``peak_rss_gb`` and the fraction of the
 machine the step uses (see ``_measure.py``): ``flops_per_step``,
 ``matmul_peak_fp32_gflops`` / ``matmul_peak_bf16_gflops`` (measured in this process
-right before the step), ``mfu_fp32`` / ``mfu_bf16``, ``aten_ops_per_step``,
+right before the step), ``mfu_fp32`` / ``mfu_bf16``, ``aten_ops_per_step`` (``kernel_ops_per_step`` of them not views),
 ``sync_ops_per_step``, ``peak_live_tensor_gb`` (tensors the step creates) and
 ``resident_state_gb`` (parameters, gradients, AdamW state).
 """
@@ -133,7 +133,8 @@ def main() -> None:
     fraction = machine_fraction(counts, fp32, bf16, peak)
     fraction["resident_state_gb"] = round(state_bytes(model, optimizers=(opt,)) / 2**30, 3)
     print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {fraction['mfu_fp32']:.1%} fp32, "
-          f"{fraction['mfu_bf16']:.1%} bf16; {counts['aten_ops_per_step']:,} aten ops, "
+          f"{fraction['mfu_bf16']:.1%} bf16; {counts['aten_ops_per_step']:,} aten ops ("
+          f"{counts['kernel_ops_per_step']:,} not views), "
           f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
           f"{counts['peak_live_tensor_gb']:.2f} GB + {fraction['resident_state_gb']:.2f} GB state, peak RSS {rss:.2f} GB")
     print(json.dumps({**fraction, "benchmark": args.benchmark, "parameters": n_params, "batch": batch, "micro_batch": micro, "blocks": blocks,
