@@ -266,9 +266,12 @@ class MultiScaleRetention(nn.Module):
         """x (*lead, N, d) -> q, k, v (*lead, H, N, dh), q and k rotated, k scaled."""
         lead = x.dim() - 2
         qkv = self.qkv_proj(x).unflatten(-1, (3, self.num_heads, self.head_dim))  # (*lead, N, 3, H, dh)
-        qkv = qkv.permute(lead + 1, *range(lead), lead + 2, lead, lead + 3).contiguous()  # (3, *lead, H, N, dh)
-        q, k = rotate(qkv[:2], *rot).unbind(0)
-        return q, k * self.scale, qkv[2]
+        q, k, v = qkv.permute(lead + 1, *range(lead), lead + 2, lead, lead + 3).unbind(0)  # (*lead, H, N, dh) views
+        # q and k rotate as one stack, v is copied once into the layout the matmuls read; the
+        # backward then joins the three gradients with one stack (slicing one contiguous qkv
+        # instead made two zero-filled full-size gradients and added them)
+        q, k = rotate(torch.stack((q, k)), *rot).unbind(0)
+        return q, k * self.scale, v.contiguous()
 
     def _finish(self, x, o):
         o = self.head_norm(o).transpose(-2, -3).flatten(-2)  # (*lead, N, d)
