@@ -118,7 +118,9 @@ def imagine(world: TokenWorld, controller: Controller, obs_tokens: dict[str, tor
     L = mask.shape[1]
     if L < context:
         raise ValueError(f"a segment of {L} steps cannot hold {context} context blocks")
-    if mask.device.type == "cpu" and not bool(mask[:, L - context:].all()):  # a check that would sync a GPU
+    # Checked on CPU tensors only, and through NumPy, so that no aten op reads a value back
+    # (on a GPU the check would stop the host; the buffer's sampler guarantees it there).
+    if mask.device.type == "cpu" and not mask[:, L - context:].detach().numpy().all():
         raise ValueError("the world-model context steps of every segment must be real (mask 1)")
     action_tokens = world.action_tokens(actions)
     with torch.no_grad():
