@@ -162,6 +162,6 @@ def test_spec3a_retention_matches_an_independent_token_by_token_reference(form):
     x = torch.randn(1, n_tok, d, dtype=torch.float64)
     rot = rotary_tables(torch.arange(start, start + n_tok), msr.head_dim, torch.float64)
     with torch.no_grad():
-        out, _, _ = msr(x, rot, chunk=3, recurrent=form == "recurrent")
+        out, _ = msr(x, rot, chunk=3, recurrent=form == "recurrent")
         expected = _reference_msr(msr, x[0], start)
     torch.testing.assert_close(out[0], expected, rtol=1e-10, atol=1e-10)

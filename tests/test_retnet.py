@@ -174,3 +174,20 @@ def test_spec3_decay_tables_are_made_once_per_pass_and_shared_by_every_layer(mon
     alone = retention_chunkwise(q, k, v, log_eta, 7)
     for a, b, c in zip(first, again, alone):
         assert torch.equal(a, c) and torch.equal(b, c)
+
+
+@pytest.mark.parametrize("pop", ["blocks", "last", "none"])
+def test_spec3_without_hidden_outputs_the_same_predictions_and_states(pop):
+    """The world model reads only POP outputs and states: ``hidden=False`` skips the last
+    layer's real-token outputs and changes neither."""
+    torch.manual_seed(0)
+    net = RetNet(RetNetConfig(d_model=16, num_layers=3, num_heads=2, dropout=0.0), 5, 4).eval()
+    x = torch.randn(2, 15, 16)
+    full, lean = net(x, pop=pop), net(x, pop=pop, hidden=False)
+    assert lean.hidden is None and full.hidden.shape == (2, 15, 16)
+    if pop == "none":
+        assert lean.pop is None
+    else:
+        torch.testing.assert_close(lean.pop, full.pop, atol=1e-6, rtol=1e-6)
+    for a, b in zip(lean.states, full.states):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)

@@ -278,30 +278,37 @@ class MultiScaleRetention(nn.Module):
         return self.out_proj(F.silu(self.g_proj(x)) * o)
 
     def forward(self, x, rot, state=None, chunk: int | None = None, tokens_per_block: int | None = None,
-                pop_x=None, pop_rot=None, pop_on: Literal["blocks", "last"] = "blocks", recurrent: bool = False,
-                tables: DecayTables | None = None):
-        """x: (B, N, d) real tokens, ``rot`` their rotary tables. Returns (out, final
-        state, pop_out). ``pop_x`` (B, P, K_obs, d) are prediction tokens run on the
-        block states (``pop_on="blocks"``: P = T + 1 states S_0..S_T) or on the final
-        state only (``"last"``: P = 1), with rotary tables ``pop_rot`` (P, 1, K_obs, dh).
+                pop: tuple[int, int] | None = None, pop_on: Literal["blocks", "last"] = "blocks",
+                recurrent: bool = False, tables: DecayTables | None = None, real_out: bool = True):
+        """x: (B, N + P K_obs, d), ``rot`` its rotary tables (N + P K_obs, dh): N real tokens,
+        then, when ``pop = (P, K_obs)``, P groups of K_obs prediction tokens. The projections,
+        the gate and the norm run on all of them at once; the retention splits them: the
+        real tokens update the state, and group p of prediction tokens runs on block state
+        S_p (``pop_on="blocks"``: P = T + 1 states S_0..S_T) or on the final state only
+        (``"last"``: P = 1), never updating it. Returns (out (B, N + P K_obs, d), final
+        state); ``real_out=False``: the real tokens' outputs are not wanted (only their
+        state), and ``out`` holds the prediction tokens' alone (B, P K_obs, d).
         ``tables``: the pass's decay tables, shared with the other layers."""
         tables = _tables(self.log_eta, tables)
-        q, k, v = self._qkv(x, rot)
+        q, k, v = self._qkv(x, rot)  # (B, H, N + P K_obs, dh)
+        n = x.shape[1] - (pop[0] * pop[1] if pop else 0)
+        qr, kr, vr = (t[:, :, :n] for t in (q, k, v))
         if recurrent:
-            o, final = retention_recurrent(q, k, v, self.log_eta, state)
+            o, final = retention_recurrent(qr, kr, vr, self.log_eta, state)
         else:
-            o, final = retention_chunkwise(q, k, v, self.log_eta, chunk or x.shape[1], state, tables)
-        pop_out = None
-        if pop_x is not None:
+            o, final = retention_chunkwise(qr, kr, vr, self.log_eta, chunk or n, state, tables)
+        if pop:
             if pop_on == "blocks":
-                states = block_states(k, v, self.log_eta, tokens_per_block, state, tables)
+                states = block_states(kr, vr, self.log_eta, tokens_per_block, state, tables)
             else:
                 states = final[:, :, None]
-            qp, kp, vp = self._qkv(pop_x, pop_rot)  # (B, P, H, Ko, dh)
-            qp, kp, vp = (t.transpose(1, 2) for t in (qp, kp, vp))  # (B, H, P, Ko, dh)
-            op = retention_on_states(qp, kp, vp, self.log_eta, states, tables).transpose(1, 2)  # (B, P, H, Ko, dh)
-            pop_out = self._finish(pop_x, op)
-        return self._finish(x, o), final, pop_out
+            qp, kp, vp = (t[:, :, n:].unflatten(2, pop) for t in (q, k, v))  # (B, H, P, K_obs, dh)
+            op = retention_on_states(qp, kp, vp, self.log_eta, states, tables).flatten(2, 3)
+            o = torch.cat([o, op], 2) if real_out else op
+        if not real_out:
+            x = x[:, n:]
+            o = o[:, :, n:] if not pop else o
+        return self._finish(x, o), final
 
 
 class RetNetLayer(nn.Module):
@@ -317,16 +324,16 @@ class RetNetLayer(nn.Module):
     def _ffn(self, x):
         return x + self.dropout(self.ffn(self.ln2(x)))
 
-    def forward(self, x, rot, state, pop_x=None, **kw):
-        r, final, pop_r = self.retention(self.ln1(x), rot, state, pop_x=None if pop_x is None else self.ln1(pop_x), **kw)
-        x = self._ffn(x + self.dropout(r))
-        pop = None if pop_x is None else self._ffn(pop_x + self.dropout(pop_r))
-        return x, final, pop
+    def forward(self, x, rot, state, **kw):
+        """x: (B, N + P K_obs, d), real tokens and then prediction tokens (see MultiScaleRetention;
+        with ``real_out=False`` the output holds the prediction tokens only)."""
+        r, final = self.retention(self.ln1(x), rot, state, **kw)
+        return self._ffn(x[:, x.shape[1] - r.shape[1]:] + self.dropout(r)), final
 
 
 @dataclass
 class RetNetOutput:
-    hidden: torch.Tensor  # (B, N, d)
+    hidden: torch.Tensor | None  # (B, N, d); None when the caller asked for no hidden states
     pop: torch.Tensor | None  # (B, P, K_obs, d)
     states: list[torch.Tensor]  # per layer (B, H, dk, dv), after the last real token
 
@@ -351,16 +358,18 @@ class RetNet(nn.Module):
 
     def forward(self, x: torch.Tensor, states: list[torch.Tensor] | None = None, start: int = 0,
                 pop: Literal["blocks", "last", "none"] = "blocks", chunk_tokens: int | None = None,
-                recurrent: bool = False) -> RetNetOutput:
+                recurrent: bool = False, hidden: bool = True) -> RetNetOutput:
         """Run real tokens ``x`` (B, N, d) that start at absolute index ``start`` after
         ``states``. ``pop="blocks"`` (N a multiple of K) predicts for every block
         boundary, S_0 (before x) .. S_T; ``"last"`` only after the final token, which
-        must end a block."""
+        must end a block. ``hidden=False``: the real tokens' outputs are not wanted (the
+        world model reads only the prediction tokens and the states), so the last layer
+        computes them no further than its retention state, and ``hidden`` is None."""
         b, n, _ = x.shape
         K = self.tokens_per_block
         dh = self.cfg.d_model // self.cfg.num_heads
         rot = rotary_tables(torch.arange(start, start + n, device=x.device), dh, x.dtype)
-        pop_x = pop_rot = None
+        groups = None
         if pop != "none":
             if (start + n) % K:
                 raise ValueError(f"POP needs whole blocks: tokens {start}..{start + n} do not end a {K}-token block")
@@ -371,22 +380,30 @@ class RetNet(nn.Module):
                 block_ids = torch.arange(first_block, first_block + n // K + 1, device=x.device)
             else:
                 block_ids = torch.tensor([(start + n) // K], device=x.device)
-            # prediction tokens for block t sit where the real tokens of block t do
+            groups = (block_ids.numel(), self.obs_tokens)
+            # Prediction tokens for block t sit where the real tokens of block t do. They
+            # follow the real tokens in one stream, so that every token-wise layer (norms,
+            # projections, gate, feed-forward, dropout) runs once on both.
             pop_positions = block_ids[:, None] * K + torch.arange(self.obs_tokens, device=x.device)
-            pop_rot = rotary_tables(pop_positions[:, None], dh, x.dtype)  # (P, 1, K_obs, dh)
-            pop_x = self.prediction_tokens.expand(b, block_ids.numel(), -1, -1)
-        kw = dict(chunk=chunk_tokens or self.cfg.chunk_blocks * K, tokens_per_block=K,
-                  pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent, pop_rot=pop_rot,
+            pop_rot = rotary_tables(pop_positions.flatten(), dh, x.dtype)  # (P K_obs, dh)
+            rot = tuple(torch.cat([real, predicted]) for real, predicted in zip(rot, pop_rot))
+            x = torch.cat([x, self.prediction_tokens.repeat(groups[0], 1).expand(b, -1, -1)], 1)
+        kw = dict(chunk=chunk_tokens or self.cfg.chunk_blocks * K, tokens_per_block=K, pop=groups,
+                  pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent,
                   tables=DecayTables(self.layers[0].retention.log_eta))  # every layer has the same decays
         checkpoint = self.cfg.activation_checkpointing and self.training and torch.is_grad_enabled()
         new_states = []
         for i, layer in enumerate(self.layers):
             state = None if states is None else states[i]
+            layer_kw = kw if hidden or i < len(self.layers) - 1 else {**kw, "real_out": False}
             if checkpoint:
-                x, s, pop_x = torch.utils.checkpoint.checkpoint(
-                    lambda x_, p_, layer=layer, state=state: layer(x_, rot, state, pop_x=p_, **kw),
-                    x, pop_x, use_reentrant=False)
+                x, s = torch.utils.checkpoint.checkpoint(
+                    lambda x_, layer=layer, state=state, kw_=layer_kw: layer(x_, rot, state, **kw_), x,
+                    use_reentrant=False)
             else:
-                x, s, pop_x = layer(x, rot, state, pop_x=pop_x, **kw)
+                x, s = layer(x, rot, state, **layer_kw)
             new_states.append(s)
-        return RetNetOutput(self.ln_f(x), None if pop_x is None else self.ln_f(pop_x), new_states)
+        x = self.ln_f(x)
+        n_real = n if hidden else 0
+        return RetNetOutput(x[:, :n] if hidden else None,
+                            None if groups is None else x[:, n_real:].unflatten(1, groups), new_states)

@@ -190,7 +190,7 @@ class WorldModel(nn.Module):
         ``(observation weight, step weight)``."""
         b, T = mask.shape
         x = self.embedding(obs_tokens, action_tokens, codebook)
-        pop = self.backbone(x, pop="blocks").pop  # (B, T + 1, K_obs, d)
+        pop = self.backbone(x, pop="blocks", hidden=False).pop  # (B, T + 1, K_obs, d)
         mask = mask.float()
 
         # Observations o_0..o_(T-1) from POP calls 0..T-1; skip the context blocks.
@@ -285,7 +285,7 @@ class WorldModel(nn.Module):
         """Feed real blocks (B, C, ...) without predicting (``state`` None: from the start)."""
         x = self.embedding(obs_tokens, action_tokens, codebook)
         retention, start = (None, 0) if state is None else (state.retention, state.position)
-        out = self.backbone(x, retention, start=start, pop="none")
+        out = self.backbone(x, retention, start=start, pop="none", hidden=False)
         return WorldModelState(out.states, start + x.shape[1])
 
     @torch.no_grad()
@@ -295,7 +295,7 @@ class WorldModel(nn.Module):
         POP call predicts o_(t+1) (sampled), r_t, d_t and the ensemble disagreement."""
         x = self.embedding({k: v[:, None] for k, v in obs_tokens.items()}, action_tokens[:, None], codebook)
         retention, start = (None, 0) if state is None else (state.retention, state.position)
-        out = self.backbone(x, retention, start=start, pop="last")
+        out = self.backbone(x, retention, start=start, pop="last", hidden=False)
         pop = out.pop[:, 0]  # (B, K_obs, d)
         next_tokens = sample_tokens(self.obs_heads(pop), temperature)
         latent = pop[:, -1]
