@@ -194,8 +194,11 @@ def block_states(k, v, log_eta, tokens_per_block: int, state=None, tables: Decay
     return _segment_states(k, v, log_eta, tokens_per_block, state, tables)
 
 
-def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None, tables: DecayTables | None = None):
-    """Chunkwise retention, any chunk length. Returns (out (B, H, N, dv), final state)."""
+def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None, tables: DecayTables | None = None,
+                        starts: torch.Tensor | None = None):
+    """Chunkwise retention, any chunk length. Returns (out (B, H, N, dv), final state).
+    ``starts``: the states at the chunk boundaries when the caller has them already
+    (POP's block states, when a chunk is one block)."""
     b, h, n, dk = q.shape
     chunk = min(chunk, n)  # a short input (one imagination block) is one chunk, not a padded one
     n_chunks = -(-n // chunk)
@@ -203,7 +206,8 @@ def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None, tables: DecayT
     if pad:
         q, k, v = (F.pad(t, (0, 0, 0, pad)) for t in (q, k, v))
     tables = _tables(log_eta, tables)
-    starts = _segment_states(k, v, log_eta, chunk, state, tables)  # (B, H, nC + 1, dk, dv); zero-padded k, v add nothing
+    if starts is None:  # (B, H, nC + 1, dk, dv); zero-padded k, v add nothing
+        starts = _segment_states(k, v, log_eta, chunk, state, tables)
     qc, kc, vc = (t.unflatten(2, (n_chunks, chunk)) for t in (q, k, v))
     intra = (qc @ kc.transpose(-1, -2)) * tables.causal(chunk, q.dtype)[None, :, None]
     out = intra @ vc
@@ -293,14 +297,18 @@ class MultiScaleRetention(nn.Module):
         q, k, v = self._qkv(x, rot)  # (B, H, N + P K_obs, dh)
         n = x.shape[1] - (pop[0] * pop[1] if pop else 0)
         qr, kr, vr = (t[:, :, :n] for t in (q, k, v))
+        states = None
+        if pop and pop_on == "blocks":
+            states = block_states(kr, vr, self.log_eta, tokens_per_block, state, tables)
         if recurrent:
             o, final = retention_recurrent(qr, kr, vr, self.log_eta, state)
         else:
-            o, final = retention_chunkwise(qr, kr, vr, self.log_eta, chunk or n, state, tables)
+            chunk = min(chunk or n, n)
+            # with one-block chunks, the chunk boundaries are the block boundaries: one computation
+            starts = states if states is not None and chunk == tokens_per_block else None
+            o, final = retention_chunkwise(qr, kr, vr, self.log_eta, chunk, state, tables, starts)
         if pop:
-            if pop_on == "blocks":
-                states = block_states(kr, vr, self.log_eta, tokens_per_block, state, tables)
-            else:
+            if states is None:  # "last": the final state only
                 states = final[:, :, None]
             qp, kp, vp = (t[:, :, n:].unflatten(2, pop) for t in (q, k, v))  # (B, H, P, K_obs, dh)
             op = retention_on_states(qp, kp, vp, self.log_eta, states, tables).flatten(2, 3)
