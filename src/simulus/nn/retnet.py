@@ -266,11 +266,10 @@ class MultiScaleRetention(nn.Module):
         self.register_buffer("log_eta", log_eta.clone(), persistent=False)
         self.scale = 1.0 / math.sqrt(self.head_dim)
 
-    def _qkv(self, x, rot):
-        """x (*lead, N, d) -> q, k, v (*lead, H, N, dh), q and k rotated, k scaled."""
-        lead = x.dim() - 2
-        qkv = self.qkv_proj(x).unflatten(-1, (3, self.num_heads, self.head_dim))  # (*lead, N, 3, H, dh)
-        q, k, v = qkv.permute(lead + 1, *range(lead), lead + 2, lead, lead + 3).unbind(0)  # (*lead, H, N, dh) views
+    def _qkv(self, projected, rot):
+        """The projection (B, N, 3 d) -> q, k, v (B, H, N, dh), contiguous, q and k rotated, k scaled."""
+        qkv = projected.unflatten(-1, (3, self.num_heads, self.head_dim))  # (B, N, 3, H, dh)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # (B, H, N, dh) views
         # q and k rotate as one stack, v is copied once into the layout the matmuls read; the
         # backward then joins the three gradients with one stack (slicing one contiguous qkv
         # instead made two zero-filled full-size gradients and added them)
@@ -294,9 +293,14 @@ class MultiScaleRetention(nn.Module):
         state), and ``out`` holds the prediction tokens' alone (B, P K_obs, d).
         ``tables``: the pass's decay tables, shared with the other layers."""
         tables = _tables(self.log_eta, tables)
-        q, k, v = self._qkv(x, rot)  # (B, H, N + P K_obs, dh)
-        n = x.shape[1] - (pop[0] * pop[1] if pop else 0)
-        qr, kr, vr = (t[:, :, :n] for t in (q, k, v))
+        n_pop = pop[0] * pop[1] if pop else 0
+        n = x.shape[1] - n_pop
+        # One projection for all tokens; split (not sliced: the backward concatenates the two
+        # gradients instead of zero-filling and adding them) so that the real and the prediction
+        # tokens' q, k, v are each contiguous for the retention's matmuls.
+        projected = self.qkv_proj(x).split([n, n_pop], 1)
+        rot_parts = list(zip(*(table.split([n, n_pop]) for table in rot)))
+        qr, kr, vr = self._qkv(projected[0], rot_parts[0])  # (B, H, N, dh)
         states = None
         if pop and pop_on == "blocks":
             states = block_states(kr, vr, self.log_eta, tokens_per_block, state, tables)
@@ -310,11 +314,11 @@ class MultiScaleRetention(nn.Module):
         if pop:
             if states is None:  # "last": the final state only
                 states = final[:, :, None]
-            qp, kp, vp = (t[:, :, n:].unflatten(2, pop) for t in (q, k, v))  # (B, H, P, K_obs, dh)
+            qp, kp, vp = (t.unflatten(2, pop) for t in self._qkv(projected[1], rot_parts[1]))  # (B, H, P, K_obs, dh)
             op = retention_on_states(qp, kp, vp, self.log_eta, states, tables).flatten(2, 3)
             o = torch.cat([o, op], 2) if real_out else op
         if not real_out:
-            x = x[:, n:]
+            x = x.split([n, n_pop], 1)[1]
             o = o[:, :, n:] if not pop else o
         return self._finish(x, o), final
 
@@ -412,6 +416,6 @@ class RetNet(nn.Module):
                 x, s = layer(x, rot, state, **layer_kw)
             new_states.append(s)
         x = self.ln_f(x)
-        n_real = n if hidden else 0
-        return RetNetOutput(x[:, :n] if hidden else None,
-                            None if groups is None else x[:, n_real:].unflatten(1, groups), new_states)
+        if not hidden:  # the last layer output the prediction tokens only
+            return RetNetOutput(None, None if groups is None else x.unflatten(1, groups), new_states)
+        return RetNetOutput(x[:, :n], None if groups is None else x[:, n:].unflatten(1, groups), new_states)
