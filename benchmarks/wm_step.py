@@ -23,7 +23,7 @@ import time
 import torch
 from _measure import instrument, machine_fraction, peaks, state_bytes
 
-from simulus.modules.optim import OptimConfig, activation_budget_bytes, make_optimizer
+from simulus.modules.optim import OptimConfig, activation_budget_bytes, balanced_micro_batch, make_optimizer
 from simulus.modules.world_model import segment_activation_bytes
 from simulus.nn.retnet import RetNetConfig
 from simulus.nn.world_model import TokenLayout, WorldModel, WorldModelConfig
@@ -77,7 +77,8 @@ def auto_micro_batch(model, batch) -> tuple[int, int]:
     """What WorldModelModule chooses with the default settings (optim.micro_batch 0): the
     activation budget over the activations one segment saves. Returns (micro, bytes)."""
     per_segment = segment_activation_bytes(model, batch)
-    return max(1, activation_budget_bytes(OptimConfig(), torch.device("cpu")) // per_segment), per_segment
+    limit = activation_budget_bytes(OptimConfig(), torch.device("cpu")) // per_segment
+    return balanced_micro_batch(batch[-2].shape[0], limit), per_segment
 
 
 def time_steps(model, opt, batch, steps: int, bf16: bool, micro: int = 0) -> float:

@@ -196,7 +196,7 @@ def test_micro_batch_is_chosen_from_the_activation_budget_and_leaves_the_rngs_al
                                                           inputs[2][:1], inputs[3][:1], inputs[4][:1]),
                                  nets.world_model)
     assert seg > 0
-    for budget_segments, expected in ((3.5, 3), (0.2, 1), (100.0, 100)):
+    for budget_segments, expected in ((3.5, 3), (4.5, 3), (0.2, 1), (100.0, 6)):  # 6 in passes of <= 4: 3 + 3
         module = WorldModelModule(nets.world_model, OptimConfig(activation_budget_gb=budget_segments * seg / 2**30),
                                   nets.tokenizer, nets.action_tokenizer)
         torch.manual_seed(0)

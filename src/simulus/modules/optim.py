@@ -67,6 +67,13 @@ def activation_budget_bytes(cfg: OptimConfig, device: torch.device) -> int:
     return 2 * 2**30
 
 
+def balanced_micro_batch(batch: int, limit: int) -> int:
+    """Segments per pass for a ``batch`` in passes of at most ``limit``: as few passes as the
+    limit allows, and as even as they can be (16 at most 9 a pass: 8 + 8, not 9 + 7)."""
+    passes = -(-batch // max(1, limit))
+    return -(-batch // passes)
+
+
 def saved_activation_bytes(fn, exclude: nn.Module) -> int:
     """Bytes of the tensors autograd saves for backward while ``fn()`` runs (the activations
     a backward pass needs), counting each storage once and leaving out ``exclude``'s

@@ -13,7 +13,7 @@ from ..nn.outputs import StepOutput
 from ..nn.world_model import WorldModel
 from ..rng import capture_rng, restore_rng
 from .base import PhaseModule
-from .optim import OptimConfig, activation_budget_bytes, saved_activation_bytes
+from .optim import OptimConfig, activation_budget_bytes, balanced_micro_batch, saved_activation_bytes
 
 
 class WorldModelModule(PhaseModule):
@@ -53,14 +53,15 @@ class WorldModelModule(PhaseModule):
     def micro_batch_for(self, inputs: tuple) -> int:
         """Segments per pass: ``optim.micro_batch``, or, when 0, the activation budget over the
         activations one segment saves (:func:`segment_activation_bytes`, measured once per
-        segment shape)."""
+        segment shape), split into passes as even as they can be."""
         if self.optim.micro_batch > 0:
             return self.optim.micro_batch
         mask = inputs[-2]
         key = (tuple(mask.shape[1:]), mask.device.type)
         if self._per_segment.get(key) is None:
             self._per_segment[key] = segment_activation_bytes(self.net, inputs)
-        return max(1, activation_budget_bytes(self.optim, mask.device) // self._per_segment[key])
+        limit = activation_budget_bytes(self.optim, mask.device) // self._per_segment[key]
+        return balanced_micro_batch(mask.shape[0], limit)
 
 
 def segment_activation_bytes(net: WorldModel, inputs: tuple) -> int:
