@@ -243,3 +243,24 @@ def test_a_bf16_mixed_fit_trains_every_phase(fit_tiny):
     metrics = {k: float(v) for k, v in cli.trainer.callback_metrics.items()}
     for phase in ("world_model", "controller"):
         assert torch.isfinite(torch.tensor(metrics[f"{phase}/loss"])), phase
+
+
+def test_activation_checkpointing_gives_the_same_loss_and_gradients():
+    """``retnet.activation_checkpointing`` recomputes each layer in the backward pass
+    (the joint real + prediction-token stream, the last layer without hidden outputs):
+    same loss and gradients as storing the activations."""
+    results = []
+    for checkpointing in (False, True):
+        nets = _nets(context=2)
+        nets.world_model.backbone.cfg.activation_checkpointing = checkpointing
+        wm = nets.world_model.train()
+        tokens, act_tok, _ = _batch(nets, b=4, T=5)
+        out = wm(tokens, act_tok, torch.randn(4, 5, generator=torch.Generator().manual_seed(2)),
+                 torch.zeros(4, 5), torch.ones(4, 5))
+        out.loss.backward()
+        results.append((out.loss.detach(), [p.grad.clone() for p in wm.parameters() if p.grad is not None]))
+    (loss_a, grads_a), (loss_b, grads_b) = results
+    torch.testing.assert_close(loss_a, loss_b, rtol=1e-6, atol=1e-6)
+    assert len(grads_a) == len(grads_b) > 0
+    for a, b in zip(grads_a, grads_b):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
