@@ -325,7 +325,8 @@ class SimulusAgent(pl.LightningModule):
         scaler = getattr(self.trainer.precision_plugin, "scaler", None)
         if scaler is not None and scaler.is_enabled():
             grads = [p.grad for group in opt.optimizer.param_groups for p in group["params"] if p.grad is not None]
-            norm = torch.nn.utils.get_total_norm(grads, 2.0) / scaler.get_scale() if grads else torch.zeros(())
+            norm = (torch.nn.utils.get_total_norm(grads, 2.0) / scaler.get_scale() if grads
+                    else torch.zeros((), device=self.device))
             self.clip_gradients(opt, gradient_clip_val=max_norm, gradient_clip_algorithm="norm")
             return norm.detach()
         params = [p for group in opt.optimizer.param_groups for p in group["params"]]
