@@ -89,7 +89,7 @@ class ActingPolicy:
         if self.state is None:
             self.state = ctrl.initial_state(n, device)
         self.state = ctrl.observe(self.state, self.tokenizer.encode(batch), self.tokenizer.codebook())
-        index = ctrl.distribution(ctrl.policy_logits(self.state), self.temperature).sample()
+        index = ctrl.sample(ctrl.policy_logits(self.state), self.temperature)
         if self.epsilon:
             explore = torch.as_tensor(self.rng.random(n) < self.epsilon, device=device)
             if explore.any():

@@ -21,6 +21,7 @@ from ..spec import ActionSpec
 from .hl_gauss import HLGaussConfig, make_regression
 from .outputs import StepOutput
 from .returns import lambda_returns
+from .sampling import sample_categorical
 
 
 @dataclass
@@ -202,6 +203,12 @@ class Controller(nn.Module):
     def distribution(self, logits: torch.Tensor, temperature: float = 1.0) -> torch.distributions.Categorical:
         # validate_args=False: the checks read values back to the host (a device sync each call)
         return torch.distributions.Categorical(logits=logits.float() / temperature, validate_args=False)
+
+    def sample(self, logits: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
+        """Action indices drawn from :meth:`distribution` (per dimension for continuous
+        actions), by inverse transform (:func:`sample_categorical`: no per-category draws,
+        no checks read back)."""
+        return sample_categorical(logits, temperature)
 
     def index_to_action(self, index: torch.Tensor) -> torch.Tensor:
         """Sampled index (discrete action, or per-dimension level) -> env action."""

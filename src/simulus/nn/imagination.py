@@ -134,7 +134,7 @@ def imagine(world: TokenWorld, controller: Controller, obs_tokens: dict[str, tor
         nonlocal state
         state = controller.observe(state, obs, world.codebook)
         logits = controller.policy_logits(state)
-        index = controller.distribution(logits, temperature).sample()
+        index = controller.sample(logits, temperature)
         seq_obs.append(obs)
         seq_logits.append(logits)
         seq_vlogits.append(controller.value_logits(state))

@@ -23,6 +23,7 @@ from ..modalities import get_modality
 from .hl_gauss import HLGaussConfig, make_regression
 from .outputs import StepOutput
 from .retnet import RetNet, RetNetConfig
+from .sampling import sample_categorical
 
 
 @dataclass
@@ -131,10 +132,7 @@ def sample_tokens(logits: dict[str, list[torch.Tensor]], temperature: float = 1.
     """Tokens drawn from the heads' logits: (..., tokens), multichannel kinds (grid) (..., tokens, C)."""
     out = {}
     for kind, channels in logits.items():
-        samples = [
-            torch.distributions.Categorical(logits=lg.float() / temperature, validate_args=False).sample()
-            for lg in channels
-        ]
+        samples = [sample_categorical(lg, temperature) for lg in channels]
         out[kind] = torch.stack(samples, -1) if get_modality(kind).multichannel else samples[0]
     return out
 
