@@ -148,6 +148,25 @@ def test_spec3_rotate_turns_each_pair_by_its_angle():
     assert torch.allclose(rotate(x, cos, signed_sin), want, atol=1e-12)
 
 
+def test_spec3_rotate_backward_is_the_rotation_by_minus_the_angle():
+    """rotate's own backward (grad cos + swap(grad signed_sin)) is the gradient of the
+    rotation: gradcheck in float64, and equal to autograd through the pairwise formula."""
+    from simulus.nn.retnet import rotary_tables, rotate
+
+    cos, signed_sin = rotary_tables(torch.arange(3, 9), 6, torch.float64)
+    x = torch.randn(2, 6, 6, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: rotate(t, cos, signed_sin), (x,))
+    grad = torch.randn(2, 6, 6, dtype=torch.float64)
+    (mine,) = torch.autograd.grad(rotate(x, cos, signed_sin), x, grad)
+    even, odd = x[..., 0::2], x[..., 1::2]
+    c, s = cos[..., 0::2], -signed_sin[..., 0::2]
+    ref = torch.stack((even * c - odd * s, odd * c + even * s), -1).flatten(-2)
+    (want,) = torch.autograd.grad(ref, x, grad)
+    torch.testing.assert_close(mine, want, atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="rotary tables"):
+        rotate(x, cos.requires_grad_(), signed_sin)
+
+
 def test_spec3_decay_tables_are_made_once_per_pass_and_shared_by_every_layer(monkeypatch):
     """Every layer has the same decays: a forward pass builds each decay table once
     (memoised in one DecayTables), whatever the number of layers, and the result
