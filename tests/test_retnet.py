@@ -169,8 +169,8 @@ def test_spec3_rotate_backward_is_the_rotation_by_minus_the_angle():
 
 def test_spec3_decay_tables_are_made_once_per_pass_and_shared_by_every_layer(monkeypatch):
     """Every layer has the same decays: a forward pass builds each decay table once
-    (memoised in one DecayTables), whatever the number of layers, and the result
-    equals retention with tables made per call."""
+    (memoised in one DecayTables), whatever the number of layers, a later pass of the
+    same shapes builds none, and the result equals retention with tables made per call."""
     from simulus.nn import retnet as rn
 
     made = []
@@ -183,6 +183,9 @@ def test_spec3_decay_tables_are_made_once_per_pass_and_shared_by_every_layer(mon
         made.clear()
         net(torch.randn(2, 15, 16), pop="blocks")
         counts[layers] = len(made)
+        made.clear()
+        net(torch.randn(2, 15, 16), pop="blocks")  # the same shapes again: kept from the first pass
+        assert not made
     assert counts[4] == counts[1] > 0
 
     q, k, v = _qkv(n=23)
@@ -193,6 +196,31 @@ def test_spec3_decay_tables_are_made_once_per_pass_and_shared_by_every_layer(mon
     alone = retention_chunkwise(q, k, v, log_eta, 7)
     for a, b, c in zip(first, again, alone):
         assert torch.equal(a, c) and torch.equal(b, c)
+
+
+def test_spec3_tables_kept_across_passes_give_the_same_outputs_and_train_after_inference_mode():
+    """The rotary and decay tables a RetNet keeps across passes equal freshly made ones
+    (a net without its caches), for recurrent steps at growing positions past the
+    rotary table's first size; tables first made under inference mode (evaluation)
+    serve a training backward afterwards."""
+    torch.manual_seed(0)
+    cfg = RetNetConfig(d_model=16, num_layers=2, num_heads=2, dropout=0.0)
+    net = RetNet(cfg, 5, 4).eval()
+    x = torch.randn(2, 5, 16)
+    with torch.inference_mode():
+        net(x, pop="last")  # caches filled under inference mode
+    states, fresh_states = None, None
+    for step in range(3):
+        start = step * 5 + (1020 if step else 0)  # past the first 1024-position table
+        out = net(x, states, start=start, pop="last")
+        fresh = RetNet(cfg, 5, 4).eval()
+        fresh.load_state_dict(net.state_dict())
+        want = fresh(x, fresh_states, start=start, pop="last")
+        assert torch.equal(out.pop, want.pop)
+        states, fresh_states = out.states, want.states
+    net.train()
+    net(x, pop="blocks").pop.sum().backward()  # inference-mode tables would refuse to be saved
+    assert net.prediction_tokens.grad is not None
 
 
 @pytest.mark.parametrize("pop", ["blocks", "last", "none"])

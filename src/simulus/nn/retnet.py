@@ -85,6 +85,37 @@ def rotary_tables(positions: torch.Tensor, head_dim: int, dtype: torch.dtype, ba
     return phase.cos().to(dtype), (phase.sin() * sign).to(dtype)
 
 
+class RotaryCache:
+    """:func:`rotary_tables` for positions ``0 .. size - 1``, made once and kept across
+    forward passes (an imagination step is a forward pass: without the cache every step
+    rebuilds its tables from float64 trigonometry). A range of positions is a slice of
+    the table, other positions an index into it; the table doubles when a position
+    passes its end. Entries are the same values :func:`rotary_tables` makes."""
+
+    def __init__(self, head_dim: int):
+        self.head_dim = head_dim
+        self._tables: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def _table(self, end: int, dtype: torch.dtype, device: torch.device):
+        key = (dtype, device)
+        table = self._tables.get(key)
+        if table is None or table[0].shape[0] < end:
+            size = max(1024, 1 << max(0, end - 1).bit_length())
+            with torch.inference_mode(False), torch.no_grad():  # usable by training afterwards
+                table = self._tables[key] = rotary_tables(torch.arange(size, device=device), self.head_dim, dtype)
+        return table
+
+    def range(self, start: int, stop: int, dtype: torch.dtype, device: torch.device):
+        """Tables of positions ``start .. stop - 1``: (stop - start, head_dim) each."""
+        cos, signed_sin = self._table(stop, dtype, device)
+        return cos[start:stop], signed_sin[start:stop]
+
+    def at(self, positions: torch.Tensor, end: int, dtype: torch.dtype):
+        """Tables of ``positions`` (1-D, every entry below ``end``): (n, head_dim) each."""
+        cos, signed_sin = self._table(end, dtype, positions.device)
+        return cos[positions], signed_sin[positions]
+
+
 def _swap_pairs(x: torch.Tensor) -> torch.Tensor:
     """``(x_0, x_1, x_2, x_3, ...) -> (x_1, x_0, x_3, x_2, ...)`` over the last dimension
     (two strided views and one stack: on a CPU 3-6x faster than ``flip``)."""
@@ -139,10 +170,15 @@ def causal_decay_matrix(log_eta: torch.Tensor, length: int) -> torch.Tensor:
 
 
 class DecayTables:
-    """The decay factors ``eta_h ** n`` of one forward pass, made once and shared by every
-    layer (all layers of a RetNet have the same decays): each table is built the first
-    time a layer asks for it and memoised by its name, lengths and dtype. The retention
-    functions make their own when given none."""
+    """Decay factors ``eta_h ** n``, made once and shared by every layer (all layers of a
+    RetNet have the same decays) and by every forward pass (:class:`RetNet` keeps one
+    across passes, remade when its decays move to another device): each table is built
+    the first time a layer asks for it and memoised by its name, lengths and dtype. The
+    retention functions make their own when given none."""
+
+    MAX_TABLES = 256
+    """A bound on the memo (a long-lived one, :class:`RetNet`'s, sees one set of shapes
+    per kind of call): past it, the memo starts over."""
 
     def __init__(self, log_eta: torch.Tensor):
         self.log_eta = log_eta
@@ -151,7 +187,12 @@ class DecayTables:
     def get(self, key: tuple, make) -> torch.Tensor:
         table = self._memo.get(key)
         if table is None:
-            table = self._memo[key] = make()
+            if len(self._memo) >= self.MAX_TABLES:
+                self._memo.clear()
+            # outside inference mode, so that a table made while evaluating can be saved
+            # for a later training backward; tables are functions of the decays only
+            with torch.inference_mode(False), torch.no_grad():
+                table = self._memo[key] = make()
         return table
 
     def causal(self, length: int, dtype: torch.dtype) -> torch.Tensor:
@@ -392,6 +433,15 @@ class RetNet(nn.Module):
         self.layers = nn.ModuleList(RetNetLayer(cfg, log_eta) for _ in range(cfg.num_layers))
         self.ln_f = nn.LayerNorm(cfg.d_model)
         self.prediction_tokens = nn.Parameter(torch.randn(obs_tokens, cfg.d_model) * 0.02)
+        self._rotary = RotaryCache(cfg.d_model // cfg.num_heads)
+        self._decay_tables: DecayTables | None = None
+
+    def decay_tables(self) -> DecayTables:
+        """The decay tables every layer and pass shares (remade when the decays were moved)."""
+        log_eta = self.layers[0].retention.log_eta
+        if self._decay_tables is None or self._decay_tables.log_eta is not log_eta:
+            self._decay_tables = DecayTables(log_eta)
+        return self._decay_tables
 
     @property
     def decays(self) -> torch.Tensor:
@@ -408,8 +458,7 @@ class RetNet(nn.Module):
         computes them no further than its retention state, and ``hidden`` is None."""
         b, n, _ = x.shape
         K = self.tokens_per_block
-        dh = self.cfg.d_model // self.cfg.num_heads
-        rot = rotary_tables(torch.arange(start, start + n, device=x.device), dh, x.dtype)
+        rot = self._rotary.range(start, start + n, x.dtype, x.device)
         groups = None
         if pop != "none":
             if (start + n) % K:
@@ -426,12 +475,12 @@ class RetNet(nn.Module):
             # follow the real tokens in one stream, so that every token-wise layer (norms,
             # projections, gate, feed-forward, dropout) runs once on both.
             pop_positions = block_ids[:, None] * K + torch.arange(self.obs_tokens, device=x.device)
-            pop_rot = rotary_tables(pop_positions.flatten(), dh, x.dtype)  # (P K_obs, dh)
+            pop_rot = self._rotary.at(pop_positions.flatten(), (start + n) + K, x.dtype)  # (P K_obs, dh)
             rot = tuple(torch.cat([real, predicted]) for real, predicted in zip(rot, pop_rot))
             x = torch.cat([x, self.prediction_tokens.repeat(groups[0], 1).expand(b, -1, -1)], 1)
         kw = dict(chunk=chunk_tokens or self.cfg.chunk_blocks * K, tokens_per_block=K, pop=groups,
                   pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent,
-                  tables=DecayTables(self.layers[0].retention.log_eta))  # every layer has the same decays
+                  tables=self.decay_tables())  # every layer has the same decays
         checkpoint = self.cfg.activation_checkpointing and self.training and torch.is_grad_enabled()
         new_states = []
         for i, layer in enumerate(self.layers):
