@@ -276,20 +276,24 @@ def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None, tables: DecayT
     if pad:
         q, k, v = (F.pad(t, (0, 0, 0, pad)) for t in (q, k, v))
     tables = _tables(log_eta, tables)
-    if starts is None:  # (B, H, nC + 1, dk, dv); zero-padded k, v add nothing
+    if starts is None and n_chunks > 1:  # (B, H, nC + 1, dk, dv); zero-padded k, v add nothing
         starts = _segment_states(k, v, log_eta, chunk, state, tables)
+    # One chunk (an imagination or acting step): its start is the carried state, if any, and
+    # the states past it are not needed (the final state is made below either way).
+    entering = starts[:, :, :-1] if starts is not None else None if state is None else state[:, :, None]
     qc, kc, vc = (t.unflatten(2, (n_chunks, chunk)) for t in (q, k, v))
     intra = (qc @ kc.transpose(-1, -2)) * tables.causal(chunk, q.dtype)[None, :, None]
     out = intra @ vc
-    out = out + (qc @ starts[:, :, :-1]) * tables.rising(chunk, q.dtype)[None, :, None, :, None]
+    if entering is not None:
+        out = out + (qc @ entering) * tables.rising(chunk, q.dtype)[None, :, None, :, None]
     out = out.flatten(2, 3)[:, :, :n]
     # The final state: padded tokens decay the last chunk's state, so take the
     # state at the start of the last chunk and add its real tokens only.
     real = chunk - pad
-    last_start = starts[:, :, -2]
     tail_k = kc[:, :, -1, :real] * tables.falling(real, q.dtype)[None, :, :, None]
-    final = tables.rising(real, q.dtype)[:, real - 1][None, :, None, None] * last_start
-    final = final + tail_k.transpose(-1, -2) @ vc[:, :, -1, :real]
+    final = tail_k.transpose(-1, -2) @ vc[:, :, -1, :real]
+    if entering is not None:
+        final = tables.rising(real, q.dtype)[:, real - 1][None, :, None, None] * entering[:, :, -1] + final
     return out, final
 
 
