@@ -1,4 +1,5 @@
-"""Time one controller training step in imagination at the Atari size.
+"""Time one controller training step in imagination at the Atari size (or, with
+``--preset suite-dmc``, at the DMC learning suite's: ``configs/suite/``).
 
 One step = sample-shaped batch of 128 segments of 22 real frames (burn-in 20 +
 context 2), tokenize every frame with the VQ-VAE encoder, burn in the LSTM,
@@ -9,6 +10,12 @@ loss, backward and AdamW on the controller. Random weights: the cost does not
 depend on them.
 
     python benchmarks/controller_step.py [--batch 128] [--steps 2] [--threads 2]
+    python benchmarks/controller_step.py --preset suite-dmc   # batch 64, burn-in 5, horizon 20
+
+``suite-dmc``: a 5-feature vector observation and one continuous action dimension (51
+levels), the suite's world model (2 layers, d=64, 2 heads) and controller (LSTM 128,
+fuser [128], separate critic core), context 1: the step that takes three quarters of a
+DMC cartpole-balance epoch of the learning suite.
 
 Prints readable lines and, as the LAST line, one JSON object with
 ``fp32_s_per_step``, ``bf16_s_per_step``, ``peak_rss_gb``, the share of the
@@ -39,6 +46,20 @@ from simulus.nn.world_model import WorldModelConfig
 from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
 
 
+PRESETS = {
+    "atari": dict(
+        obs=ObsSpec((ModalitySpec("image", (64, 64, 3)),)), action=ActionSpec("discrete", 6),
+        world_model=dict(retnet=RetNetConfig(d_model=256, num_layers=10, num_heads=4, decay_blocks=(4, 16))),
+        controller={}, batch=128, burn_in=20, horizon=10,
+        frames=lambda b, L: {"image": torch.randint(0, 256, (b, L, 64, 64, 3), dtype=torch.uint8)}),
+    "suite-dmc": dict(  # configs/suite/base.yaml + dmc_cartpole_balance.yaml
+        obs=ObsSpec((ModalitySpec("vector", (5,)),)), action=ActionSpec("continuous", 1),
+        world_model=dict(retnet=RetNetConfig(d_model=64, num_layers=2, num_heads=2, decay_blocks=(4, 16)), context=1),
+        controller=dict(lstm_dim=128, fuser=(128,), shared_backbone=False, gamma=0.997), batch=64, burn_in=5, horizon=20,
+        frames=lambda b, L: {"vector": torch.randn(b, L, 5)}),
+}
+
+
 @contextmanager
 def timed(acc: dict, key: str):
     t0 = time.perf_counter()
@@ -48,28 +69,32 @@ def timed(acc: dict, key: str):
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--batch", type=int, default=128)
-    p.add_argument("--burn-in", type=int, default=20)
-    p.add_argument("--horizon", type=int, default=10)
+    p.add_argument("--preset", choices=list(PRESETS), default="atari")
+    p.add_argument("--batch", type=int, default=None, help="segments per step (default: the preset's)")
+    p.add_argument("--burn-in", type=int, default=None)
+    p.add_argument("--horizon", type=int, default=None)
     p.add_argument("--steps", type=int, default=2, help="timed steps per precision after one warm-up")
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--cached-tokens", action="store_true",
                    help="frames already tokenized (the replay buffer's token cache in steady state: a frame is "
                         "encoded once per tokenizer version, not once per sample)")
     args = p.parse_args()
+    preset = PRESETS[args.preset]
+    for key in ("batch", "burn_in", "horizon"):
+        if getattr(args, key) is None:
+            setattr(args, key, preset[key])
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    nets = build_networks(ObsSpec((ModalitySpec("image", (64, 64, 3)),)), ActionSpec("discrete", 6),
-                          TokenizerConfig(image={"perceptual_weight": 0.0}),
-                          WorldModelConfig(retnet=RetNetConfig(d_model=256, num_layers=10, num_heads=4, decay_blocks=(4, 16))),
-                          ControllerConfig())
+    nets = build_networks(preset["obs"], preset["action"], TokenizerConfig(image={"perceptual_weight": 0.0}),
+                          WorldModelConfig(**preset["world_model"]), ControllerConfig(**preset["controller"]))
     module = ControllerModule(nets.controller, None, ImaginationConfig(horizon=args.horizon, burn_in=args.burn_in),
                               nets.tokenizer, nets.world_model, nets.action_tokenizer)
     opt = make_optimizer(nets.controller, OptimConfig(lr=2e-4, weight_decay=0.01, grad_clip=3.0))  # the project's (fused)
     L = args.burn_in + nets.world_model.cfg.context
-    batch = {"obs": {"image": torch.randint(0, 256, (args.batch, L, 64, 64, 3), dtype=torch.uint8)},
-             "actions": torch.randint(0, 6, (args.batch, L)), "mask": torch.ones(args.batch, L)}
+    batch = {"obs": preset["frames"](args.batch, L), "mask": torch.ones(args.batch, L),
+             "actions": (torch.randint(0, 6, (args.batch, L)) if preset["action"].kind == "discrete"
+                         else torch.rand(args.batch, L, preset["action"].n) * 2 - 1)}
 
     if args.cached_tokens:
         batch["obs_tokens"] = {"image": nets.tokenizer.encode(batch["obs"])["image"]}
@@ -121,7 +146,7 @@ def main() -> None:
           f"{counts['kernel_ops_per_step']:,} not views), "
           f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
           f"{counts['peak_live_tensor_gb']:.2f} GB")
-    print(json.dumps({**fraction, "benchmark": "controller_step", "cached_tokens": args.cached_tokens, "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
+    print(json.dumps({**fraction, "benchmark": "controller_step", "preset": args.preset, "cached_tokens": args.cached_tokens, "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
                       "threads": torch.get_num_threads(), "fp32_s_per_step": round(results["fp32"], 3),
                       "bf16_s_per_step": round(results["bf16"], 3), "fp32_share": results["fp32_share"],
                       "bf16_share": results["bf16_share"], "peak_rss_gb": round(rss, 3)}))
