@@ -100,7 +100,7 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=0, help="override the preset batch size")
     p.add_argument("--micro-batch", type=int, default=0,
                    help="segments per forward/backward pass (gradient accumulation); 0: the default settings' "
-                        "automatic choice (2 GB of saved activations on a CPU); -1: the whole batch at once")
+                        "automatic choice (1 GB of saved activations on a CPU); -1: the whole batch at once")
     p.add_argument("--checkpointing", action="store_true",
                    help="activation checkpointing per layer (recompute in backward: less memory, more compute)")
     args = p.parse_args()

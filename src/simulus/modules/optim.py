@@ -27,8 +27,9 @@ class OptimConfig:
     update up to float rounding, with only one micro-batch's activations in memory). 0: as many as fit
     ``activation_budget_gb``. The other modules take the whole batch at once."""
     activation_budget_gb: float = 0.0
-    """Memory for one pass's saved activations when ``micro_batch`` is 0 (0: 2 GB on a CPU, a quarter of
-    the device's memory on a GPU)."""
+    """Memory for one pass's saved activations when ``micro_batch`` is 0 (0: 1 GB on a CPU, a quarter of
+    the device's memory on a GPU). On a CPU, memory traffic is what a step's time goes to:
+    at 1 GB the Atari step peaks at 1.7 GB RSS (4.0 GB at 2 GB) in about the same fp32 time."""
 
 
 _NO_DECAY = (nn.Embedding, nn.LayerNorm, nn.GroupNorm, nn.BatchNorm1d, nn.BatchNorm2d)
@@ -64,7 +65,7 @@ def activation_budget_bytes(cfg: OptimConfig, device: torch.device) -> int:
         return int(cfg.activation_budget_gb * 2**30)
     if device.type == "cuda":
         return torch.cuda.get_device_properties(device).total_memory // 4
-    return 2 * 2**30
+    return 1 * 2**30
 
 
 def balanced_micro_batch(batch: int, limit: int) -> int:
