@@ -278,9 +278,15 @@ def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None, tables: DecayT
     tables = _tables(log_eta, tables)
     if starts is None and n_chunks > 1:  # (B, H, nC + 1, dk, dv); zero-padded k, v add nothing
         starts = _segment_states(k, v, log_eta, chunk, state, tables)
-    # One chunk (an imagination or acting step): its start is the carried state, if any, and
-    # the states past it are not needed (the final state is made below either way).
-    entering = starts[:, :, :-1] if starts is not None else None if state is None else state[:, :, None]
+    # The state entering each chunk. One chunk (an imagination or acting step) enters with
+    # the carried state, if any: the states past it are not needed (the final state is made
+    # below either way).
+    if starts is not None:
+        entering = starts[:, :, :-1]
+    elif state is not None:
+        entering = state[:, :, None]
+    else:
+        entering = None
     qc, kc, vc = (t.unflatten(2, (n_chunks, chunk)) for t in (q, k, v))
     intra = (qc @ kc.transpose(-1, -2)) * tables.causal(chunk, q.dtype)[None, :, None]
     out = intra @ vc
@@ -479,7 +485,7 @@ class RetNet(nn.Module):
             # follow the real tokens in one stream, so that every token-wise layer (norms,
             # projections, gate, feed-forward, dropout) runs once on both.
             pop_positions = block_ids[:, None] * K + torch.arange(self.obs_tokens, device=x.device)
-            pop_rot = self._rotary.at(pop_positions.flatten(), (start + n) + K, x.dtype)  # (P K_obs, dh)
+            pop_rot = self._rotary.at(pop_positions.flatten(), start + n + K, x.dtype)  # (P K_obs, dh)
             rot = tuple(torch.cat([real, predicted]) for real, predicted in zip(rot, pop_rot))
             x = torch.cat([x, self.prediction_tokens.repeat(groups[0], 1).expand(b, -1, -1)], 1)
         kw = dict(chunk=chunk_tokens or self.cfg.chunk_blocks * K, tokens_per_block=K, pop=groups,
