@@ -93,11 +93,11 @@ def main() -> None:
     opt = make_optimizer(nets.controller, OptimConfig(lr=2e-4, weight_decay=0.01, grad_clip=3.0))  # the project's (fused)
     L = args.burn_in + nets.world_model.cfg.context
     batch = {"obs": preset["frames"](args.batch, L), "mask": torch.ones(args.batch, L),
-             "actions": (torch.randint(0, 6, (args.batch, L)) if preset["action"].kind == "discrete"
+             "actions": (torch.randint(0, preset["action"].n, (args.batch, L)) if preset["action"].kind == "discrete"
                          else torch.rand(args.batch, L, preset["action"].n) * 2 - 1)}
 
     if args.cached_tokens:
-        batch["obs_tokens"] = {"image": nets.tokenizer.encode(batch["obs"])["image"]}
+        batch["obs_tokens"] = nets.tokenizer.encode(batch["obs"])
 
     # split the time: tokenization (encoder) vs. world-model imagination steps
     parts: dict[str, float] = {}
