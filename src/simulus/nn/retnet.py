@@ -209,9 +209,23 @@ class DecayTables:
         return self.get(("falling", length, dtype), lambda: _powers(
             self.log_eta, torch.arange(length - 1, -1, -1, device=self.log_eta.device, dtype=self.log_eta.dtype)).to(dtype))
 
+    def shaped(self, name: str, length: int, dtype: torch.dtype, shape: tuple[int, ...]) -> torch.Tensor:
+        """Table ``name`` (``causal``, ``rising``, ``falling``) viewed as ``shape`` (-1: the
+        heads' and lengths' sizes, as ``view`` reads it) to broadcast against (B, H, ...)
+        operands: the view is kept with the table, so a layer's call adds no view ops."""
+        return self.get((name, length, dtype, shape), lambda: getattr(self, name)(length, dtype).view(shape))
+
 
 def _tables(log_eta: torch.Tensor, tables: DecayTables | None) -> DecayTables:
     return DecayTables(log_eta) if tables is None else tables
+
+
+def _bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for operands with the same leading (batch) shape, as one ``bmm`` over the
+    flattened leading dims: the same kernel call that ``torch.matmul`` makes, without its
+    broadcasting ``expand`` ops (two per product, and per layer a dozen products)."""
+    lead = a.shape[:-2]
+    return torch.bmm(a.reshape(-1, *a.shape[-2:]), b.reshape(-1, *b.shape[-2:])).view(*lead, a.shape[-2], b.shape[-1])
 
 
 def retention_recurrent(q, k, v, log_eta, state=None):
@@ -231,14 +245,15 @@ def _segment_states(k, v, log_eta, length: int, state=None, tables: DecayTables 
     multiple of L, plus the initial one: (B, H, n_seg + 1, dk, dv).
 
     ``U_c = sum_j eta^(L - 1 - j) k_j^T v_j`` per segment and
-    ``S_c = sum_(c' <= c) eta^(L (c - c')) U_c' + eta^(L c) S_0``, as one einsum.
+    ``S_c = sum_(c' <= c) eta^(L (c - c')) U_c' + eta^(L c) S_0``, as one product per head.
     """
     b, h, n, dk = k.shape
     n_seg = n // length
     tables = _tables(log_eta, tables)
-    zeta = tables.get(("zeta", length, n_seg, k.dtype), lambda: tables.falling(length, k.dtype).repeat(1, n_seg))
-    ks = (k * zeta[None, :, :, None]).unflatten(2, (n_seg, length))
-    u = torch.einsum("bhcld,bhcle->bhcde", ks, v.unflatten(2, (n_seg, length)))
+    zeta = tables.get(("zeta", length, n_seg, k.dtype),
+                      lambda: tables.falling(length, k.dtype).repeat(1, n_seg).view(1, h, n, 1))
+    ks = (k * zeta).view(b, h, n_seg, length, dk)
+    u = _bmm(ks.transpose(-1, -2), v.view(b, h, n_seg, length, v.shape[-1]))  # (B, H, C, dk, dv)
 
     def seg():
         return torch.arange(1, n_seg + 1, device=k.device, dtype=log_eta.dtype)
@@ -247,10 +262,15 @@ def _segment_states(k, v, log_eta, length: int, state=None, tables: DecayTables 
         diff = seg()[:, None] - seg()[None, :]
         return (_powers(log_eta, length * diff.clamp_min(0)) * (diff >= 0)).to(k.dtype)  # (H, C, C)
 
-    states = torch.einsum("hcs,bhsde->bhcde", tables.get(("mix", length, n_seg, k.dtype), mix), u)
+    # the mix over segments as one bmm per head: (H, C, C) @ (H, C, B dk dv)
+    dv = u.shape[-1]
+    per_head = u.permute(1, 2, 0, 3, 4).reshape(h, n_seg, b * dk * dv)
+    mixed = torch.bmm(tables.get(("mix", length, n_seg, k.dtype), mix), per_head)
+    states = mixed.view(h, n_seg, b, dk, dv).permute(2, 0, 1, 3, 4)  # (B, H, C, dk, dv)
     if state is not None:
-        carried = tables.get(("carried", length, n_seg, k.dtype), lambda: _powers(log_eta, length * seg()).to(k.dtype))
-        states = states + carried[None, :, :, None, None] * state[:, :, None]
+        carried = tables.get(("carried", length, n_seg, k.dtype),
+                             lambda: _powers(log_eta, length * seg()).to(k.dtype).view(1, h, n_seg, 1, 1))
+        states = states + carried * state[:, :, None]
         first = state[:, :, None]
     else:
         first = torch.zeros_like(states[:, :, :1])
@@ -288,18 +308,19 @@ def retention_chunkwise(q, k, v, log_eta, chunk: int, state=None, tables: DecayT
     else:
         entering = None
     qc, kc, vc = (t.unflatten(2, (n_chunks, chunk)) for t in (q, k, v))
-    intra = (qc @ kc.transpose(-1, -2)) * tables.causal(chunk, q.dtype)[None, :, None]
-    out = intra @ vc
+    intra = _bmm(qc, kc.transpose(-1, -2)) * tables.shaped("causal", chunk, q.dtype, (1, h, 1, chunk, chunk))
+    out = _bmm(intra, vc)
     if entering is not None:
-        out = out + (qc @ entering) * tables.rising(chunk, q.dtype)[None, :, None, :, None]
+        out = out + _bmm(qc, entering) * tables.shaped("rising", chunk, q.dtype, (1, h, 1, chunk, 1))
     out = out.flatten(2, 3)[:, :, :n]
     # The final state: padded tokens decay the last chunk's state, so take the
     # state at the start of the last chunk and add its real tokens only.
     real = chunk - pad
-    tail_k = kc[:, :, -1, :real] * tables.falling(real, q.dtype)[None, :, :, None]
-    final = tail_k.transpose(-1, -2) @ vc[:, :, -1, :real]
+    tail_k = kc[:, :, -1, :real] * tables.shaped("falling", real, q.dtype, (1, h, real, 1))
+    final = _bmm(tail_k.transpose(-1, -2), vc[:, :, -1, :real])
     if entering is not None:
-        final = tables.rising(real, q.dtype)[:, real - 1][None, :, None, None] * entering[:, :, -1] + final
+        through = tables.get(("through", real, q.dtype), lambda: tables.rising(real, q.dtype)[:, real - 1].view(1, h, 1, 1))
+        final = through * entering[:, :, -1] + final
     return out, final
 
 
@@ -311,8 +332,9 @@ def retention_on_states(q, k, v, log_eta, states, tables: DecayTables | None = N
     """
     length = q.shape[3]
     tables = _tables(log_eta, tables)
-    out = ((q @ k.transpose(-1, -2)) * tables.causal(length, q.dtype)[None, :, None]) @ v
-    return out + (q @ states) * tables.rising(length, q.dtype)[None, :, None, :, None]
+    h = q.shape[1]
+    out = _bmm(_bmm(q, k.transpose(-1, -2)) * tables.shaped("causal", length, q.dtype, (1, h, 1, length, length)), v)
+    return out + _bmm(q, states) * tables.shaped("rising", length, q.dtype, (1, h, 1, length, 1))
 
 
 # ----------------------------------------------------------------------------- layers
