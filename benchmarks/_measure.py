@@ -1,7 +1,8 @@
 """What the step benchmarks measure besides seconds: the fraction of the machine a step uses.
 
 * :func:`matmul_peak_gflops`: the machine's achievable peak, a 4096 x 4096 matmul
-  in fp32 and in bf16, measured in the benchmark's own process right before its step;
+  in fp32 and in bf16 (smaller where a dtype has no matrix units and one product
+  would take seconds), measured in the benchmark's own process right before its step;
 * :func:`instrument`: one step run under :class:`OpCounter`: FLOPs of the forward and
   backward (``torch.utils.flop_counter``'s per-op formulas, the ones FlopCounterMode
   uses, without its module tracker, which fails on no-grad calls inside a graded
@@ -42,11 +43,25 @@ SYNC_OPS = {"_local_scalar_dense", "nonzero", "nonzero_static", "masked_select",
             "unique_consecutive", "unique_dim", "repeat_interleave", "bincount", "histc", "equal", "is_nonzero"}
 
 
-def matmul_peak_gflops(dtype: torch.dtype, n: int = 4096, reps: int = 3) -> float:
-    """Best-of-``reps`` GFLOP/s of an ``n x n`` matmul in ``dtype`` on the CPU."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+def matmul_peak_gflops(dtype: torch.dtype, n: int = 4096, reps: int = 3, budget_s: float = 2.0) -> float:
+    """Best-of-``reps`` GFLOP/s of an ``n x n`` matmul in ``dtype`` on the CPU.
+
+    On a CPU without matrix units for ``dtype`` (bf16 on an AVX2-only machine runs
+    emulated, some 20x slower than fp32) one 4096 product can take a minute, so ``n`` is
+    halved (not below 1024) until a product is estimated, from a 1024 one, to take at most
+    ``budget_s``. A smaller product reads a little lower than the large-matrix peak."""
+    small = 1024
+    a, b = torch.randn(small, small, dtype=dtype), torch.randn(small, small, dtype=dtype)
     a @ b  # warm-up
-    best = float("inf")
+    t0 = time.perf_counter()
+    a @ b
+    small_s = time.perf_counter() - t0
+    while n > small and small_s * (n / small) ** 3 > budget_s:
+        n //= 2
+    if n != small:
+        a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+        a @ b  # warm-up
+    best = small_s if n == small else float("inf")
     for _ in range(reps):
         t0 = time.perf_counter()
         a @ b
