@@ -99,7 +99,7 @@ def test_spec2_continuous_actions_51_levels():
 
 # ------------------------------------------------------------------ SPEC 4 JSD
 def _members(logits_list):
-    return [{"vector": [lg]} for lg in logits_list]
+    return {"vector": [torch.stack(logits_list)]}  # members stacked first, as EnsembleHeads gives them
 
 
 def test_spec4_jsd_zero_for_identical_members():

@@ -93,14 +93,65 @@ def test_spec4_ensemble_loss_does_not_reach_the_backbone():
 
 
 def test_spec4_each_member_trains_on_its_own_share():
+    """Member m's loss reaches member m's weights from its own rows only: 8 rows, 4 members,
+    2 rows each; a member's gradient changes when one of its rows does, and no other's."""
     nets = _nets()
     tokens, act_tok, _ = _batch(nets, b=8)
     wm = nets.world_model
-    seen = []
-    for m, head in enumerate(wm.ensemble):
-        head.register_forward_hook(lambda _m, inp, _o, m=m: seen.append((m, inp[0].shape[0])))
-    wm(tokens, act_tok, torch.randn(8, 5), torch.zeros(8, 5), torch.ones(8, 5))
-    assert sorted(seen) == [(m, 2) for m in range(4)]
+
+    def member_grads(tok):
+        wm.zero_grad(set_to_none=True)
+        torch.manual_seed(5)
+        wm(tok, act_tok, torch.zeros(8, 5), torch.zeros(8, 5), torch.ones(8, 5)).logs["ensemble_loss"].backward()
+        w1 = wm.ensemble.weights["vector"]["w1"].grad
+        return w1.clone()
+
+    base = member_grads(tokens)
+    assert base.shape[0] == 4 and all(base[m].abs().sum() > 0 for m in range(4))
+    torch.manual_seed(5)
+    where = torch.argsort(torch.randperm(8))  # the forward's draw: member m owns rows where[m::4]
+    row = int(where[1])  # one of member 1's
+    changed = {k: v.clone() for k, v in tokens.items()}
+    changed["vector"][row] = (changed["vector"][row] + 7) % nets.world_model.layout.obs_vocab["vector"][0]
+    moved = member_grads(changed)
+    differs = [not torch.allclose(moved[m], base[m]) for m in range(4)]
+    assert differs == [m == 1 for m in range(4)], differs
+
+
+def test_spec4_stacked_ensemble_equals_separate_heads_and_loads_their_checkpoints():
+    """EnsembleHeads (issue 13: one batched product for all members) computes what E separate
+    ObservationHeads with the same weights compute (rtol 1e-5), its initial weights are the ones
+    E separate heads would draw, and a state dict with per-member heads loads into it."""
+    from simulus.nn.world_model import EnsembleHeads, ObservationHeads
+
+    nets = _nets()
+    layout, d = nets.world_model.layout, nets.world_model.cfg.retnet.d_model
+    torch.manual_seed(2)
+    separate = torch.nn.ModuleList(ObservationHeads(layout, d) for _ in range(3))
+    torch.manual_seed(2)
+    stacked = EnsembleHeads(layout, d, 3)
+    old_state = {f"ens.{k}": v for k, v in separate.state_dict().items()}
+    fresh = EnsembleHeads(layout, d, 3)
+    missing = fresh.load_state_dict({k[len("ens."):]: v for k, v in old_state.items()})
+    assert not missing.missing_keys and not missing.unexpected_keys
+    for a, b in zip(stacked.state_dict().values(), fresh.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)  # same initial draws
+
+    pop = torch.randn(5, layout.tokens_per_obs, d)
+    shared = stacked.shared(pop)
+    rows = torch.randn(3, 2, 4, layout.tokens_per_obs, d)
+    own = stacked(rows)
+    some = stacked(rows[[2, 0]], torch.tensor([2, 0]))
+    for m, head in enumerate(separate):
+        ref_shared, ref_own = head(pop), head(rows[m])
+        for kind in ref_shared:
+            for c in range(len(ref_shared[kind])):
+                torch.testing.assert_close(shared[kind][c][m], ref_shared[kind][c], rtol=1e-5, atol=1e-5)
+                torch.testing.assert_close(own[kind][c][m], ref_own[kind][c], rtol=1e-5, atol=1e-5)
+    for p, m in enumerate([2, 0]):
+        ref = separate[m](rows[m])
+        for kind in ref:
+            torch.testing.assert_close(some[kind][0][p], ref[kind][0], rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("action", [ActionSpec("discrete", 3), ActionSpec("continuous", 2)])

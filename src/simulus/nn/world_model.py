@@ -91,6 +91,91 @@ class ObservationHeads(nn.Module):
         return out
 
 
+class EnsembleHeads(nn.Module):
+    """The ensemble's ``E`` observation heads (each the same MLP per modality as
+    :class:`ObservationHeads`), with the members' weights stacked so that one batched
+    product per layer runs every member: no Python loop over members (issue 13).
+
+    :meth:`forward` takes each member's own rows, (P, R, ..., K_obs, d) for the members
+    ``members`` (all E when None); :meth:`shared` runs every member on the same input.
+    Parameters are initialised as E separate :class:`ObservationHeads` would be (same draws,
+    same order); checkpoints written with per-member heads (``ensemble.<m>.heads.<kind>.<i>``)
+    load into the stacked layout."""
+
+    def __init__(self, layout: TokenLayout, d: int, members: int):
+        super().__init__()
+        self.layout = layout
+        self.members = members
+        heads = [ObservationHeads(layout, d) for _ in range(members)]
+        self.weights = nn.ModuleDict()
+        for kind in layout.obs_tokens:
+            per_member = [h.heads[kind] for h in heads]  # Linear, LayerNorm, SiLU, Linear
+
+            def stacked(get):
+                return nn.Parameter(torch.stack([get(m).detach() for m in per_member]))
+
+            self.weights[kind] = nn.ParameterDict({
+                "w1": stacked(lambda m: m[0].weight.t()), "b1": stacked(lambda m: m[0].bias[None]),  # (E, d, h), (E, 1, h)
+                "ln_w": stacked(lambda m: m[1].weight[None]), "ln_b": stacked(lambda m: m[1].bias[None]),
+                "w2": stacked(lambda m: m[3].weight.t()), "b2": stacked(lambda m: m[3].bias[None]),  # (E, h, V), (E, 1, V)
+            })
+        for kind, mask in layout.valid_values.items():
+            self.register_buffer(f"valid_{kind}", mask, persistent=False)
+        self._register_load_state_dict_pre_hook(self._from_per_member_heads)
+
+    def __len__(self) -> int:
+        return self.members
+
+    def _mlp(self, kind: str, x: torch.Tensor, members: torch.Tensor | None, shared: bool) -> torch.Tensor:
+        """x: (P, M, d), or (M, d) when ``shared`` -> (P, M, V)."""
+        w = self.weights[kind]
+        params = [w[n] if members is None else w[n].index_select(0, members) for n in ("w1", "b1", "ln_w", "ln_b", "w2", "b2")]
+        w1, b1, ln_w, ln_b, w2, b2 = params
+        if shared:
+            x = x.expand(w1.shape[0], *x.shape)
+        h = torch.baddbmm(b1, x, w1)
+        h = F.silu(F.layer_norm(h, h.shape[-1:]) * ln_w + ln_b)
+        return torch.baddbmm(b2, h, w2)
+
+    def _heads(self, pop: torch.Tensor, members: torch.Tensor | None, shared: bool) -> dict[str, list[torch.Tensor]]:
+        lead = pop.shape[:-2] if shared else pop.shape[1:-2]
+        n_out = self.members if members is None else members.numel()
+        out, start = {}, 0
+        for kind, n in self.layout.obs_tokens.items():
+            x = pop[..., start:start + n, :]
+            start += n
+            x = x.reshape(-1, x.shape[-1]) if shared else x.reshape(x.shape[0], -1, x.shape[-1])
+            logits = self._mlp(kind, x, members, shared).view(n_out, *lead, n, -1)
+            if kind in self.layout.valid_values:
+                logits = logits.masked_fill(~getattr(self, f"valid_{kind}"), -1e9)
+            out[kind] = list(logits.split(list(self.layout.obs_vocab[kind]), -1))
+        return out
+
+    def forward(self, pop: torch.Tensor, members: torch.Tensor | None = None) -> dict[str, list[torch.Tensor]]:
+        """pop: (P, R, ..., K_obs, d), member ``members[p]``'s own rows (``members`` None:
+        P = E, in member order) -> kind -> list (per channel) of logits (P, R, ..., tokens, vocab)."""
+        return self._heads(pop, members, shared=False)
+
+    def shared(self, pop: torch.Tensor) -> dict[str, list[torch.Tensor]]:
+        """Every member on the same input: pop (..., K_obs, d) -> logits (E, ..., tokens, vocab)."""
+        return self._heads(pop, None, shared=True)
+
+    def _from_per_member_heads(self, state_dict, prefix, *args):
+        old = f"{prefix}0.heads."
+        if not any(k.startswith(old) for k in state_dict):
+            return
+        layers = {"w1": ("0.weight", True), "b1": ("0.bias", False), "ln_w": ("1.weight", False),
+                  "ln_b": ("1.bias", False), "w2": ("3.weight", True), "b2": ("3.bias", False)}
+        for kind in self.layout.obs_tokens:
+            for name, (suffix, transpose) in layers.items():
+                keys = [f"{prefix}{m}.heads.{kind}.{suffix}" for m in range(self.members)]
+                if not all(k in state_dict for k in keys):
+                    continue
+                tensors = [state_dict.pop(k) for k in keys]
+                tensors = [t.t() if transpose else t[None] for t in tensors]
+                state_dict[f"{prefix}weights.{kind}.{name}"] = torch.stack(tensors)
+
+
 def observation_ce(logits: dict[str, list[torch.Tensor]], targets: dict[str, torch.Tensor]) -> torch.Tensor:
     """Cross-entropy per observation token (multichannel kinds, grid: summed over
     channels), averaged over the observation's tokens: (...) with the leading shape
@@ -109,16 +194,17 @@ def observation_ce(logits: dict[str, list[torch.Tensor]], targets: dict[str, tor
     return total / count
 
 
-def ensemble_jsd(member_logits: list[dict[str, list[torch.Tensor]]]) -> torch.Tensor:
+def ensemble_jsd(member_logits: dict[str, list[torch.Tensor]]) -> torch.Tensor:
     """Jensen-Shannon divergence ``H(mean p_i) - mean H(p_i)`` of the members'
-    next-token distributions, averaged over each modality's tokens (summed over the
-    channels of the heads' per-channel logits: grid) and summed over modalities:
-    (...) leading shape."""
+    next-token distributions: ``member_logits`` kind -> list (one per channel) of the
+    members' logits stacked first, (E, ..., tokens, vocab) (:class:`EnsembleHeads`).
+    Averaged over each modality's tokens (summed over a grid's channels) and summed over
+    modalities: (...) leading shape."""
     total = 0.0
-    for kind in member_logits[0]:
+    for channels in member_logits.values():
         per_token = 0.0
-        for c in range(len(member_logits[0][kind])):
-            logp = torch.stack([m[kind][c].float().log_softmax(-1) for m in member_logits])  # (E, ..., tok, V)
+        for lg in channels:
+            logp = lg.float().log_softmax(-1)  # (E, ..., tok, V)
             p = logp.exp()
             mean_p = p.mean(0)
             h_mean = -(mean_p * mean_p.clamp_min(1e-12).log()).sum(-1)
@@ -173,7 +259,7 @@ class WorldModel(nn.Module):
         self.regression = make_regression(cfg.reward)
         self.reward_head = nn.Sequential(nn.Linear(d, 2 * d), nn.SiLU(), nn.Linear(2 * d, self.regression.out_features))
         self.termination_head = _mlp_head(d, d, 2)
-        self.ensemble = nn.ModuleList(ObservationHeads(layout, d) for _ in range(cfg.ensemble_size))
+        self.ensemble = EnsembleHeads(layout, d, cfg.ensemble_size)
 
     # ------------------------------------------------------------------ training
     def forward(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor, rewards: torch.Tensor,
@@ -206,20 +292,8 @@ class WorldModel(nn.Module):
         # Row i belongs to member perm[i] % M for a random permutation perm: member m owns the
         # rows where perm takes the values m, m + M, ...: argsort(perm)[m::M], a size known
         # without reading the permutation back (no nonzero: no device sync).
-        ens_ce = torch.zeros_like(obs_ce)
         feats = pop[:, :T].detach()
-        if members is None:
-            n_members = len(self.ensemble)
-            where = torch.argsort(torch.randperm(b, device=mask.device))
-            for m, head in enumerate(self.ensemble):
-                rows = where[m::n_members]
-                if rows.numel():
-                    member_logits = head(feats[rows])
-                    ens_ce[rows] = observation_ce(member_logits, {k: v[rows] for k, v in obs_tokens.items()})
-        else:  # a micro-batch whose rows come grouped by member
-            for m, start, stop in members:
-                member_logits = self.ensemble[m](feats[start:stop])
-                ens_ce[start:stop] = observation_ce(member_logits, {k: v[start:stop] for k, v in obs_tokens.items()})
+        ens_ce = self._ensemble_ce(feats, obs_tokens, members)
         obs_total, step_total = (None, None) if totals is None else totals
 
         def masked_mean(v, w, total=None):
@@ -238,6 +312,37 @@ class WorldModel(nn.Module):
                 "ensemble_loss": ens_loss, "termination_acc": term_acc, "reward_mae": reward_mae}
         # per-sample loss (obs CE + reward loss): the replay priorities (SPEC 5)
         return StepOutput(obs_loss + rew_loss + ter_loss + ens_loss, logs, per_sample.detach())
+
+    def _ensemble_ce(self, feats: torch.Tensor, obs_tokens: dict[str, torch.Tensor],
+                     members: list[tuple[int, int, int]] | None) -> torch.Tensor:
+        """Each member's observation CE on its own rows of ``feats`` (B, T, K_obs, d), in one
+        batched pass: (B, T), every row's CE from the member that owns it. ``members``: see
+        :meth:`forward` (None: row i belongs to member perm[i] % E for a random permutation perm:
+        member m owns the rows where perm takes the values m, m + E, ...: argsort(perm)[m::E], a
+        size known without reading the permutation back: no nonzero, no device sync)."""
+        b = feats.shape[0]
+        device = feats.device
+        n_members = len(self.ensemble)
+        if members is None:
+            where = torch.argsort(torch.randperm(b, device=device))
+            per = -(-b // n_members)  # rows per member, the last ones padded with valid 0
+            pad = per * n_members - b
+            padded = where.repeat(-(-(b + pad) // b))[: b + pad] if pad else where  # pad with real rows
+            rows = padded.view(per, n_members).t()  # (E, per): member m's rows where[m::E]
+            valid = (torch.arange(per * n_members, device=device) < b).view(per, n_members).t()
+            ids = None
+        else:  # a micro-batch whose rows come grouped by member: (m, start, stop)
+            per = max(stop - start for _, start, stop in members)
+            index = [list(range(start, stop)) + [start] * (per - (stop - start)) for _, start, stop in members]
+            mask = [[1] * (stop - start) + [0] * (per - (stop - start)) for _, start, stop in members]
+            rows = torch.tensor(index, device=device)
+            valid = torch.tensor(mask, device=device, dtype=torch.bool)
+            ids = torch.tensor([m for m, _, _ in members], device=device)
+        logits = self.ensemble(feats[rows], ids)  # (P, per, T, ...)
+        ce = observation_ce(logits, {k: v[rows] for k, v in obs_tokens.items()})  # (P, per, T)
+        ce = ce * valid[..., None]
+        return torch.zeros(b, ce.shape[-1], device=device, dtype=ce.dtype).index_put_(
+            (rows.flatten(),), ce.flatten(0, 1), accumulate=True)
 
     def accumulate(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor, rewards: torch.Tensor,
                    terminated: torch.Tensor, mask: torch.Tensor, codebook: torch.Tensor | None, micro_batch: int,
@@ -299,7 +404,7 @@ class WorldModel(nn.Module):
         latent = pop[:, -1]
         reward = self.regression.predict(self.reward_head(latent))
         done_prob = self.termination_head(latent).float().softmax(-1)[:, 1]
-        jsd = ensemble_jsd([head(pop) for head in self.ensemble])
+        jsd = ensemble_jsd(self.ensemble.shared(pop))
         return WorldModelStep(WorldModelState(out.states, start + x.shape[1]), next_tokens, reward, done_prob, jsd)
 
 
