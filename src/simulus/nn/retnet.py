@@ -379,13 +379,18 @@ class MultiScaleRetention(nn.Module):
         return q, k * self.scale, v.contiguous()
 
     def _finish(self, x, o):
-        o = self.head_norm(o).transpose(-2, -3).flatten(-2)  # (*lead, N, d)
+        """x: (B N, d) rows, o: (B, H, N, dh) -> (B N, d)."""
+        o = self.head_norm(o).transpose(1, 2).reshape(x.shape)
         return self.out_proj(F.silu(self.g_proj(x)) * o)
 
     def forward(self, x, rot, state=None, chunk: int | None = None, tokens_per_block: int | None = None,
                 pop: tuple[int, int] | None = None, pop_on: Literal["blocks", "last"] = "blocks",
-                recurrent: bool = False, tables: DecayTables | None = None, real_out: bool = True):
-        """x: (B, N + P K_obs, d), ``rot`` its rotary tables (N + P K_obs, dh): N real tokens,
+                recurrent: bool = False, tables: DecayTables | None = None, real_out: bool = True,
+                batch: int | None = None):
+        """x: (B, N + P K_obs, d), or the same flattened to rows (B (N + P K_obs), d) with
+        ``batch`` = B (the RetNet's residual stream: its linear layers then run on rows, with
+        no reshape around each; the output is in x's layout). ``rot``: x's rotary tables
+        (N + P K_obs, dh): N real tokens,
         then, when ``pop = (P, K_obs)``, P groups of K_obs prediction tokens. The projections,
         the gate and the norm run on all of them at once; the retention splits them: the
         real tokens update the state, and group p of prediction tokens runs on block state
@@ -395,12 +400,16 @@ class MultiScaleRetention(nn.Module):
         state), and ``out`` holds the prediction tokens' alone (B, P K_obs, d).
         ``tables``: the pass's decay tables, shared with the other layers."""
         tables = _tables(self.log_eta, tables)
+        rows = x.dim() == 2
+        b = batch if rows else x.shape[0]
+        x = x if rows else x.reshape(-1, x.shape[-1])
+        total = x.shape[0] // b
         n_pop = pop[0] * pop[1] if pop else 0
-        n = x.shape[1] - n_pop
+        n = total - n_pop
         # One projection for all tokens; split (not sliced: the backward concatenates the two
         # gradients instead of zero-filling and adding them) so that the real and the prediction
         # tokens' q, k, v are each contiguous for the retention's matmuls.
-        projected = self.qkv_proj(x).split([n, n_pop], 1)
+        projected = self.qkv_proj(x).view(b, total, -1).split([n, n_pop], 1)
         rot_parts = list(zip(*(table.split([n, n_pop]) for table in rot)))
         qr, kr, vr = self._qkv(projected[0], rot_parts[0])  # (B, H, N, dh)
         states = None
@@ -420,9 +429,10 @@ class MultiScaleRetention(nn.Module):
             op = retention_on_states(qp, kp, vp, self.log_eta, states, tables).flatten(2, 3)
             o = torch.cat([o, op], 2) if real_out else op
         if not real_out:
-            x = x.split([n, n_pop], 1)[1]
+            x = x.view(b, total, -1)[:, n:].reshape(-1, x.shape[-1])
             o = o[:, :, n:] if not pop else o
-        return self._finish(x, o), final
+        out = self._finish(x, o)
+        return (out if rows else out.view(b, -1, out.shape[-1])), final
 
 
 class RetNetLayer(nn.Module):
@@ -438,11 +448,16 @@ class RetNetLayer(nn.Module):
     def _ffn(self, x):
         return x + self.dropout(self.ffn(self.ln2(x)))
 
-    def forward(self, x, rot, state, **kw):
-        """x: (B, N + P K_obs, d), real tokens and then prediction tokens (see MultiScaleRetention;
-        with ``real_out=False`` the output holds the prediction tokens only)."""
-        r, final = self.retention(self.ln1(x), rot, state, **kw)
-        return self._ffn(x[:, x.shape[1] - r.shape[1]:] + self.dropout(r)), final
+    def forward(self, x, rot, state, batch: int, **kw):
+        """x: rows (B (N + P K_obs), d) of ``batch`` = B sequences, real tokens and then
+        prediction tokens (see MultiScaleRetention; with ``real_out=False`` the output holds the
+        prediction tokens' rows only)."""
+        r, final = self.retention(self.ln1(x), rot, state, batch=batch, **kw)
+        if r.shape[0] != x.shape[0]:  # the prediction tokens' rows only: the residual's last ones
+            total, keep = x.shape[0] // batch, r.shape[0] // batch
+            x = x.view(batch, total, x.shape[-1])[:, total - keep:]
+            return self._ffn((x + self.dropout(r).view(x.shape)).view(r.shape)), final
+        return self._ffn(x + self.dropout(r)), final
 
 
 @dataclass
@@ -514,6 +529,8 @@ class RetNet(nn.Module):
                   pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent,
                   tables=self.decay_tables())  # every layer has the same decays
         checkpoint = self.cfg.activation_checkpointing and self.training and torch.is_grad_enabled()
+        kw["batch"] = b
+        x = x.reshape(-1, x.shape[-1])  # the residual stream as rows: (B tokens, d)
         new_states = []
         for i, layer in enumerate(self.layers):
             state = None if states is None else states[i]
@@ -525,7 +542,7 @@ class RetNet(nn.Module):
             else:
                 x, s = layer(x, rot, state, **layer_kw)
             new_states.append(s)
-        x = self.ln_f(x)
+        x = self.ln_f(x).view(b, -1, x.shape[-1])
         if not hidden:  # the last layer output the prediction tokens only
             return RetNetOutput(None, None if groups is None else x.unflatten(1, groups), new_states)
         return RetNetOutput(x[:, :n], None if groups is None else x[:, n:].unflatten(1, groups), new_states)

@@ -283,8 +283,9 @@ class WorldModel(nn.Module):
         obs_ce = observation_ce(self.obs_heads(pop[:, :T]), obs_tokens)  # (B, T)
 
         # Reward and termination of block t from the last output of POP call t + 1.
-        latent = pop[:, 1:, -1]  # (B, T, d)
-        reward_loss = self.regression.loss(self.reward_head(latent), rewards)
+        latent = pop[:, 1:, -1].contiguous()  # (B, T, d), copied once for both heads
+        reward_logits = self.reward_head(latent)
+        reward_loss = self.regression.loss(reward_logits, rewards)
         term_logits = self.termination_head(latent).float()
         term_loss = F.cross_entropy(term_logits.flatten(0, 1), terminated.long().flatten(), reduction="none").view(b, T)
 
@@ -305,7 +306,7 @@ class WorldModel(nn.Module):
         ens_loss = masked_mean(ens_ce, obs_mask, obs_total)
         per_sample = (obs_ce * obs_mask).sum(1) / obs_mask.sum(1).clamp_min(1) + (reward_loss * mask).sum(1) / mask.sum(1).clamp_min(1)
         with torch.no_grad():
-            reward_pred = self.regression.predict(self.reward_head(latent))
+            reward_pred = self.regression.predict(reward_logits.detach())
             term_acc = masked_mean((term_logits.argmax(-1) == terminated.long()).float(), mask, step_total)
             reward_mae = masked_mean((reward_pred - rewards.float()).abs(), mask, step_total)
         logs = {"obs_loss": obs_loss, "reward_loss": rew_loss, "termination_loss": ter_loss,
