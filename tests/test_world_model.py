@@ -315,3 +315,18 @@ def test_activation_checkpointing_gives_the_same_loss_and_gradients():
     assert len(grads_a) == len(grads_b) > 0
     for a, b in zip(grads_a, grads_b):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_spec1_weight_decay_reaches_the_stacked_ensemble_matrices_only():
+    """SPEC 1: WM weight decay on weight matrices only. The stacked ensemble's two linear
+    weights are decayed like any nn.Linear weight; its biases and norm affines are not."""
+    from simulus.modules.optim import OptimConfig, param_groups
+
+    wm = _nets().world_model
+    decay, no_decay = param_groups(wm, OptimConfig(weight_decay=0.05, decay_matrices_only=True))
+    names = {id(p): n for n, p in wm.named_parameters()}
+    decayed = {names[id(p)] for p in decay["params"]}
+    ensemble = {n for n in names.values() if n.startswith("ensemble.")}
+    assert {n for n in ensemble if n in decayed} == {n for n in ensemble if n.endswith((".w1", ".w2"))}
+    assert any(n.endswith(".w1") for n in ensemble) and no_decay["weight_decay"] == 0.0
+    assert "obs_heads.heads.vector.0.weight" in decayed and "obs_heads.heads.vector.0.bias" not in decayed

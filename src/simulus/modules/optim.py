@@ -43,7 +43,9 @@ def param_groups(module: nn.Module, cfg: OptimConfig) -> list[dict]:
         for name, p in mod.named_parameters(recurse=False):
             if not p.requires_grad:
                 continue
-            is_matrix = isinstance(mod, (nn.Linear, nn.Conv1d, nn.Conv2d)) and name == "weight"
+            # a module may name its weight matrices itself (stacked ones: EnsembleHeads)
+            is_matrix = (isinstance(mod, (nn.Linear, nn.Conv1d, nn.Conv2d)) and name == "weight") or \
+                name in getattr(mod, "weight_matrices", ())
             (decay if is_matrix and not isinstance(mod, _NO_DECAY) else no_decay).append(p)
     return [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 

@@ -114,11 +114,15 @@ class EnsembleHeads(nn.Module):
             def stacked(get):
                 return nn.Parameter(torch.stack([get(m).detach() for m in per_member]))
 
-            self.weights[kind] = nn.ParameterDict({
+            params = nn.ParameterDict({
                 "w1": stacked(lambda m: m[0].weight.t()), "b1": stacked(lambda m: m[0].bias[None]),  # (E, d, h), (E, 1, h)
                 "ln_w": stacked(lambda m: m[1].weight[None]), "ln_b": stacked(lambda m: m[1].bias[None]),
                 "w2": stacked(lambda m: m[3].weight.t()), "b2": stacked(lambda m: m[3].bias[None]),  # (E, h, V), (E, 1, V)
             })
+            # the linear layers' weights: weight decay applies to them as to any nn.Linear's
+            # (optim.param_groups with decay_matrices_only), not to biases and norms
+            params.weight_matrices = ("w1", "w2")
+            self.weights[kind] = params
         for kind, mask in layout.valid_values.items():
             self.register_buffer(f"valid_{kind}", mask, persistent=False)
         self._register_load_state_dict_pre_hook(self._from_per_member_heads)
