@@ -330,3 +330,63 @@ def test_spec1_weight_decay_reaches_the_stacked_ensemble_matrices_only():
     assert {n for n in ensemble if n in decayed} == {n for n in ensemble if n.endswith((".w1", ".w2"))}
     assert any(n.endswith(".w1") for n in ensemble) and no_decay["weight_decay"] == 0.0
     assert "obs_heads.heads.vector.0.weight" in decayed and "obs_heads.heads.vector.0.bias" not in decayed
+
+
+def test_a_checkpoint_of_the_per_member_ensemble_resumes_with_its_adamw_state_stacked():
+    """Weights and the world model's AdamW state written when the ensemble had one module per
+    member (before 43dedf0) load into the stacked layout, and the next AdamW step is the one the
+    per-member layout would have taken (AdamW is elementwise)."""
+    import copy
+
+    from simulus.modules.optim import OptimConfig, make_optimizer
+    from simulus.modules.world_model import WorldModelModule
+    from simulus.nn.world_model import EnsembleHeads, ObservationHeads
+
+    nets = _nets()
+    wm = nets.world_model
+    ens = wm.ensemble
+    # the per-member layout, holding the same weights
+    legacy = copy.deepcopy(wm)
+    heads = torch.nn.ModuleList(ObservationHeads(wm.layout, wm.cfg.retnet.d_model) for _ in range(len(ens)))
+    with torch.no_grad():
+        for m, head in enumerate(heads):
+            for kind in wm.layout.obs_tokens:
+                for name, (suffix, transpose) in EnsembleHeads.LEGACY.items():
+                    stacked = ens.weights[kind][name][m]
+                    layer, attr = suffix.split(".")
+                    getattr(head.heads[kind][int(layer)], attr).copy_(stacked.t() if transpose else stacked[0])
+    legacy.ensemble = heads
+    cfg = OptimConfig(lr=1e-2, weight_decay=0.05, decay_matrices_only=True)
+    opt_new, opt_old = make_optimizer(wm, cfg), make_optimizer(legacy, cfg)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(2):  # the same gradients in both layouts
+        for p in wm.parameters():
+            p.grad = torch.randn(p.shape, generator=g)
+        new_of = dict(wm.named_parameters())
+        for n, p in legacy.named_parameters():
+            if n.startswith("ensemble."):
+                m, _, kind, layer, attr = n.split(".")[1:]
+                name = next(k for k, (sfx, _) in EnsembleHeads.LEGACY.items() if sfx == f"{layer}.{attr}")
+                grad = new_of[f"ensemble.weights.{kind}.{name}"].grad[int(m)]
+                # contiguous, as autograd makes them (the fused AdamW reads a grad in its memory order)
+                p.grad = grad.t().contiguous() if EnsembleHeads.LEGACY[name][1] else grad[0].clone()
+            else:
+                p.grad = new_of[n].grad.clone()
+        opt_new.step()
+        opt_old.step()
+
+    resumed = copy.deepcopy(wm)
+    resumed.load_state_dict(legacy.state_dict())  # the per-member weights, stacked by the pre-hook
+    for (n, a), b in zip(wm.state_dict().items(), resumed.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7, msg=lambda m, n=n: f"{n}: {m}")
+    module = WorldModelModule(resumed, cfg, nets.tokenizer, nets.action_tokenizer)
+    opt = make_optimizer(resumed, cfg)
+    opt.load_state_dict(module.upgrade_optimizer_state(opt_old.state_dict()))
+    expected = opt_new.state_dict()
+    got = opt.state_dict()
+    assert [len(gr["params"]) for gr in got["param_groups"]] == [len(gr["params"]) for gr in expected["param_groups"]]
+    for i, entry in expected["state"].items():
+        for k, v in entry.items():
+            torch.testing.assert_close(got["state"][i][k], v, rtol=1e-6, atol=1e-8, msg=f"{i} {k}")
+    with pytest.raises(ValueError, match="per-member ensemble layout"):
+        module.upgrade_optimizer_state(opt_new.state_dict())  # already stacked: not the legacy counts

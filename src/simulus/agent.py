@@ -228,6 +228,12 @@ class SimulusAgent(pl.LightningModule):
                     raise ValueError(f"this checkpoint was written for environment {saved['env_id']} with "
                                      f"{key} {saved[key]}, but this run's environment {mine['env_id']} has "
                                      f"{mine[key]}; use a checkpoint of this environment (--data.env.id)")
+        legacy = any(".ensemble.0.heads." in k for k in checkpoint.get("state_dict", {}))
+        if legacy and checkpoint.get("optimizer_states") and "world_model" in self.active_phases:
+            # written with one ensemble module per member: its weights are stacked when they load
+            # (EnsembleHeads' pre-hook), and the world model's AdamW state is stacked here
+            i = self.active_phases.index("world_model")
+            checkpoint["optimizer_states"][i] = self.world_model.upgrade_optimizer_state(checkpoint["optimizer_states"][i])
         own = self.state_dict()
         wrong = [(k, tuple(v.shape), tuple(own[k].shape)) for k, v in checkpoint.get("state_dict", {}).items()
                  if k in own and hasattr(v, "shape") and tuple(v.shape) != tuple(own[k].shape)]

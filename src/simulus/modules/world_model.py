@@ -13,7 +13,7 @@ from ..nn.outputs import StepOutput
 from ..nn.world_model import WorldModel
 from ..rng import capture_rng, restore_rng
 from .base import PhaseModule
-from .optim import OptimConfig, activation_budget_bytes, balanced_micro_batch, saved_activation_bytes
+from .optim import OptimConfig, activation_budget_bytes, balanced_micro_batch, param_groups, saved_activation_bytes
 
 
 class WorldModelModule(PhaseModule):
@@ -44,6 +44,49 @@ class WorldModelModule(PhaseModule):
             backward(out.loss)
             return out
         return self.net.accumulate(*inputs, micro, backward)
+
+    def upgrade_optimizer_state(self, state: dict) -> dict:
+        """An AdamW state dict written when the ensemble had one module per member (before
+        its heads were stacked, 43dedf0) -> the same state for the stacked layout: each
+        member's moments stacked as its weights are (AdamW is elementwise, so the update
+        goes on as it would have). Raises ValueError when the state does not have the
+        per-member layout's parameter counts."""
+        ens = self.net.ensemble
+        names = {id(p): n for n, p in self.net.named_parameters()}
+        groups = [[names[id(p)] for p in g["params"]] for g in param_groups(self.net, self.optim)]
+        if len(state["param_groups"]) != len(groups):
+            raise ValueError(f"the checkpoint's world-model optimizer has {len(state['param_groups'])} parameter "
+                             f"groups, this model's {len(groups)}")
+
+        def legacy_group(suffix: str) -> int:  # decay on the linear weights only, when in two groups
+            return 0 if len(groups) == 1 or suffix in ("0.weight", "3.weight") else 1
+
+        new_state, new_groups, index = {}, [], 0
+        for gi, (names_now, saved) in enumerate(zip(groups, state["param_groups"])):
+            kept = [n for n in names_now if not n.startswith("ensemble.")]
+            legacy = [n for n in ens.legacy_names() if legacy_group(".".join(n.split(".")[-2:])) == gi]
+            if len(saved["params"]) != len(kept) + len(legacy):
+                raise ValueError(f"the checkpoint's world-model optimizer group {gi} has {len(saved['params'])} "
+                                 f"parameters, not the {len(kept) + len(legacy)} of the per-member ensemble layout")
+            # the ensemble is the world model's last module: its parameters end every group
+            where = dict(zip(kept + [f"ensemble.{n}" for n in legacy], saved["params"]))
+            ids = []
+            for n in names_now:
+                if not n.startswith("ensemble."):
+                    entry = state["state"].get(where[n])
+                else:  # ensemble.weights.<kind>.<name>: stack the members' entries
+                    _, _, kind, name = n.split(".")
+                    suffix = ens.LEGACY[name][0]
+                    members = [state["state"].get(where[f"ensemble.{m}.heads.{kind}.{suffix}"]) for m in range(len(ens))]
+                    entry = None if any(e is None for e in members) else {
+                        k: (members[0][k] if k == "step" else ens.stack_legacy(name, [e[k] for e in members]))
+                        for k in members[0]}
+                if entry is not None:
+                    new_state[index] = entry
+                ids.append(index)
+                index += 1
+            new_groups.append({**saved, "params": ids})
+        return {"state": new_state, "param_groups": new_groups}
 
     def _inputs(self, batch: dict) -> tuple:
         obs_tokens = self.world.encode(batch["obs"], batch.get("obs_tokens"))

@@ -164,20 +164,33 @@ class EnsembleHeads(nn.Module):
         """Every member on the same input: pop (..., K_obs, d) -> logits (E, ..., tokens, vocab)."""
         return self._heads(pop, None, shared=True)
 
+    # the per-member layout's parameter of each stacked one, and whether it was transposed
+    LEGACY = {"w1": ("0.weight", True), "b1": ("0.bias", False), "ln_w": ("1.weight", False),
+              "ln_b": ("1.bias", False), "w2": ("3.weight", True), "b2": ("3.bias", False)}
+
+    def legacy_names(self) -> list[str]:
+        """The per-member layout's parameter names (``<m>.heads.<kind>.<layer>.<weight|bias>``),
+        in the order its modules listed them."""
+        return [f"{m}.heads.{kind}.{suffix}" for m in range(self.members) for kind in self.layout.obs_tokens
+                for suffix in ("0.weight", "0.bias", "1.weight", "1.bias", "3.weight", "3.bias")]
+
+    @classmethod
+    def stack_legacy(cls, name: str, per_member: list[torch.Tensor]) -> torch.Tensor:
+        """The stacked parameter ``name`` (or a tensor shaped like it: an AdamW moment) from the
+        members' tensors of its per-member layout."""
+        transpose = cls.LEGACY[name][1]
+        return torch.stack([t.t() if transpose else t[None] for t in per_member])
+
     def _from_per_member_heads(self, state_dict, prefix, *args):
         old = f"{prefix}0.heads."
         if not any(k.startswith(old) for k in state_dict):
             return
-        layers = {"w1": ("0.weight", True), "b1": ("0.bias", False), "ln_w": ("1.weight", False),
-                  "ln_b": ("1.bias", False), "w2": ("3.weight", True), "b2": ("3.bias", False)}
         for kind in self.layout.obs_tokens:
-            for name, (suffix, transpose) in layers.items():
+            for name, (suffix, _) in self.LEGACY.items():
                 keys = [f"{prefix}{m}.heads.{kind}.{suffix}" for m in range(self.members)]
                 if not all(k in state_dict for k in keys):
                     continue
-                tensors = [state_dict.pop(k) for k in keys]
-                tensors = [t.t() if transpose else t[None] for t in tensors]
-                state_dict[f"{prefix}weights.{kind}.{name}"] = torch.stack(tensors)
+                state_dict[f"{prefix}weights.{kind}.{name}"] = self.stack_legacy(name, [state_dict.pop(k) for k in keys])
 
 
 def observation_ce(logits: dict[str, list[torch.Tensor]], targets: dict[str, torch.Tensor]) -> torch.Tensor:
