@@ -210,9 +210,9 @@ class DecayTables:
             self.log_eta, torch.arange(length - 1, -1, -1, device=self.log_eta.device, dtype=self.log_eta.dtype)).to(dtype))
 
     def shaped(self, name: str, length: int, dtype: torch.dtype, shape: tuple[int, ...]) -> torch.Tensor:
-        """Table ``name`` (``causal``, ``rising``, ``falling``) viewed as ``shape`` (-1: the
-        heads' and lengths' sizes, as ``view`` reads it) to broadcast against (B, H, ...)
-        operands: the view is kept with the table, so a layer's call adds no view ops."""
+        """Table ``name`` (``causal``, ``rising``, ``falling``) viewed as ``shape`` to broadcast
+        against (B, H, ...) operands: the view is kept with the table, so a layer's call adds
+        no view ops."""
         return self.get((name, length, dtype, shape), lambda: getattr(self, name)(length, dtype).view(shape))
 
 
@@ -527,9 +527,8 @@ class RetNet(nn.Module):
             x = torch.cat([x, self.prediction_tokens.repeat(groups[0], 1).expand(b, -1, -1)], 1)
         kw = dict(chunk=chunk_tokens or self.cfg.chunk_blocks * K, tokens_per_block=K, pop=groups,
                   pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent,
-                  tables=self.decay_tables())  # every layer has the same decays
+                  tables=self.decay_tables(), batch=b)  # every layer has the same decays
         checkpoint = self.cfg.activation_checkpointing and self.training and torch.is_grad_enabled()
-        kw["batch"] = b
         x = x.reshape(-1, x.shape[-1])  # the residual stream as rows: (B tokens, d)
         new_states = []
         for i, layer in enumerate(self.layers):

@@ -67,31 +67,42 @@ def _mlp_head(d: int, hidden: int, out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.SiLU(), nn.Linear(hidden, out))
 
 
-class ObservationHeads(nn.Module):
+class _TokenLogits(nn.Module):
+    """What every observation head does with its logits: values a token may not take
+    (``layout.valid_values``) masked out, and a multichannel kind's logits split per channel."""
+
+    def __init__(self, layout: TokenLayout):
+        super().__init__()
+        self.layout = layout
+        for kind, mask in layout.valid_values.items():
+            self.register_buffer(f"valid_{kind}", mask, persistent=False)
+
+    def _channels(self, kind: str, logits: torch.Tensor) -> list[torch.Tensor]:
+        """(..., tokens, sum of vocabs) -> list (one per channel) of (..., tokens, vocab)."""
+        if kind in self.layout.valid_values:
+            logits = logits.masked_fill(~getattr(self, f"valid_{kind}"), -1e9)
+        return list(logits.split(list(self.layout.obs_vocab[kind]), -1))
+
+
+class ObservationHeads(_TokenLogits):
     """One MLP head per modality on the POP outputs (grid: one per channel)."""
 
     def __init__(self, layout: TokenLayout, d: int):
-        super().__init__()
-        self.layout = layout
+        super().__init__(layout)
         self.heads = nn.ModuleDict(
             {kind: _mlp_head(d, 2 * d, sum(layout.obs_vocab[kind])) for kind in layout.obs_tokens}
         )
-        for kind, mask in layout.valid_values.items():
-            self.register_buffer(f"valid_{kind}", mask, persistent=False)
 
     def forward(self, pop: torch.Tensor) -> dict[str, list[torch.Tensor]]:
         """pop: (..., K_obs, d) -> kind -> list (one per channel) of logits (..., tokens, vocab)."""
         out, start = {}, 0
         for kind, n in self.layout.obs_tokens.items():
-            logits = self.heads[kind](pop[..., start:start + n, :])
+            out[kind] = self._channels(kind, self.heads[kind](pop[..., start:start + n, :]))
             start += n
-            if kind in self.layout.valid_values:
-                logits = logits.masked_fill(~getattr(self, f"valid_{kind}"), -1e9)
-            out[kind] = list(logits.split(list(self.layout.obs_vocab[kind]), -1))
         return out
 
 
-class EnsembleHeads(nn.Module):
+class EnsembleHeads(_TokenLogits):
     """The ensemble's ``E`` observation heads (each the same MLP per modality as
     :class:`ObservationHeads`), with the members' weights stacked so that one batched
     product per layer runs every member: no Python loop over members (issue 13).
@@ -103,8 +114,7 @@ class EnsembleHeads(nn.Module):
     load into the stacked layout."""
 
     def __init__(self, layout: TokenLayout, d: int, members: int):
-        super().__init__()
-        self.layout = layout
+        super().__init__(layout)
         self.members = members
         heads = [ObservationHeads(layout, d) for _ in range(members)]
         self.weights = nn.ModuleDict()
@@ -123,8 +133,6 @@ class EnsembleHeads(nn.Module):
             # (optim.param_groups with decay_matrices_only), not to biases and norms
             params.weight_matrices = ("w1", "w2")
             self.weights[kind] = params
-        for kind, mask in layout.valid_values.items():
-            self.register_buffer(f"valid_{kind}", mask, persistent=False)
         self._register_load_state_dict_pre_hook(self._from_per_member_heads)
 
     def __len__(self) -> int:
@@ -149,10 +157,7 @@ class EnsembleHeads(nn.Module):
             x = pop[..., start:start + n, :]
             start += n
             x = x.reshape(-1, x.shape[-1]) if shared else x.reshape(x.shape[0], -1, x.shape[-1])
-            logits = self._mlp(kind, x, members, shared).view(n_out, *lead, n, -1)
-            if kind in self.layout.valid_values:
-                logits = logits.masked_fill(~getattr(self, f"valid_{kind}"), -1e9)
-            out[kind] = list(logits.split(list(self.layout.obs_vocab[kind]), -1))
+            out[kind] = self._channels(kind, self._mlp(kind, x, members, shared).view(n_out, *lead, n, -1))
         return out
 
     def forward(self, pop: torch.Tensor, members: torch.Tensor | None = None) -> dict[str, list[torch.Tensor]]:
@@ -172,7 +177,7 @@ class EnsembleHeads(nn.Module):
         """The per-member layout's parameter names (``<m>.heads.<kind>.<layer>.<weight|bias>``),
         in the order its modules listed them."""
         return [f"{m}.heads.{kind}.{suffix}" for m in range(self.members) for kind in self.layout.obs_tokens
-                for suffix in ("0.weight", "0.bias", "1.weight", "1.bias", "3.weight", "3.bias")]
+                for suffix, _ in self.LEGACY.values()]  # LEGACY lists them in that order
 
     @classmethod
     def stack_legacy(cls, name: str, per_member: list[torch.Tensor]) -> torch.Tensor:
@@ -307,9 +312,6 @@ class WorldModel(nn.Module):
         term_loss = F.cross_entropy(term_logits.flatten(0, 1), terminated.long().flatten(), reduction="none").view(b, T)
 
         # Ensemble on stop-gradient features; member m trains on its own share of the batch.
-        # Row i belongs to member perm[i] % M for a random permutation perm: member m owns the
-        # rows where perm takes the values m, m + M, ...: argsort(perm)[m::M], a size known
-        # without reading the permutation back (no nonzero: no device sync).
         feats = pop[:, :T].detach()
         ens_ce = self._ensemble_ce(feats, obs_tokens, members)
         obs_total, step_total = (None, None) if totals is None else totals
