@@ -152,13 +152,29 @@ def mfu(flops: int, seconds: float, peak_gflops: float) -> float:
     return round(flops / seconds / (peak_gflops * 1e9), 4)
 
 
-def machine_fraction(counts: dict, fp32_s: float, bf16_s: float | None, peaks: dict) -> dict:
-    """The JSON fields every step benchmark reports beside its seconds."""
+def machine_fraction(counts: dict, fp32_s: float | None, bf16_s: float | None, peaks: dict) -> dict:
+    """The JSON fields every step benchmark reports beside its seconds; a precision that
+    was not timed (``--precision``) gets ``None``."""
     out = {**counts, **{f"matmul_peak_{k}_gflops": round(v, 1) for k, v in peaks.items()}}
-    out["mfu_fp32"] = mfu(counts["flops_per_step"], fp32_s, peaks["fp32"])
-    if bf16_s is not None:
-        out["mfu_bf16"] = mfu(counts["flops_per_step"], bf16_s, peaks["bf16"])
+    for name, seconds in (("fp32", fp32_s), ("bf16", bf16_s)):
+        out[f"mfu_{name}"] = None if seconds is None else mfu(counts["flops_per_step"], seconds, peaks[name])
     return out
+
+
+PRECISIONS = {"both": ("fp32", "bf16"), "fp32": ("fp32",), "bf16": ("bf16",)}
+
+
+def add_precision_argument(parser) -> None:
+    """``--precision {both,fp32,bf16}``: which precisions a step benchmark times. On a CPU
+    without bf16 matrix units (AVX2 only) bf16 runs emulated, tens of times slower than fp32,
+    and a paper-size bf16 step can take many minutes: time fp32 alone there."""
+    parser.add_argument("--precision", choices=sorted(PRECISIONS), default="both",
+                        help="precisions to time (default both; fp32 on a CPU that emulates bf16)")
+
+
+def percent(fraction: float | None) -> str:
+    """An MFU for the readable lines: ``43.7%``, or ``not timed``."""
+    return "not timed" if fraction is None else f"{fraction:.1%}"
 
 
 def peaks() -> dict:

@@ -22,6 +22,8 @@ Prints readable lines and, as the LAST line, one JSON object with
 step spent tokenizing and imagining, and the fraction of the machine the step
 uses (``_measure.py``): ``flops_per_step``, ``matmul_peak_*_gflops``, ``mfu_fp32`` /
 ``mfu_bf16``, ``aten_ops_per_step`` (``kernel_ops_per_step`` of them not views), ``sync_ops_per_step``, ``peak_live_tensor_gb``.
+``--precision fp32`` times fp32 only, for a CPU without bf16 units (it emulates bf16
+tens of times slower); what is not timed is ``null`` in the JSON.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import time
 from contextlib import contextmanager
 
 import torch
-from _measure import instrument, machine_fraction, peaks
+from _measure import PRECISIONS, add_precision_argument, instrument, machine_fraction, peaks, percent
 
 from simulus.modules.controller import ControllerModule, ImaginationConfig
 from simulus.modules.optim import OptimConfig, make_optimizer
@@ -78,6 +80,7 @@ def main() -> None:
     p.add_argument("--cached-tokens", action="store_true",
                    help="frames already tokenized (the replay buffer's token cache in steady state: a frame is "
                         "encoded once per tokenizer version, not once per sample)")
+    add_precision_argument(p)
     args = p.parse_args()
     preset = PRESETS[args.preset]
     for key in ("batch", "burn_in", "horizon"):
@@ -129,7 +132,8 @@ def main() -> None:
     results = {}
     peak = peaks()
     print(f"matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
-    for name, bf16 in (("fp32", False), ("bf16", True)):
+    for name in PRECISIONS[args.precision]:
+        bf16 = name == "bf16"
         one(bf16)  # warm-up
         parts.clear()
         times = [one(bf16) for _ in range(args.steps)]
@@ -140,16 +144,17 @@ def main() -> None:
               f"world-model imagination {share.get('imagine_wm', 0):.0%})")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     counts = instrument(lambda: one(False))
-    fraction = machine_fraction(counts, results["fp32"], results["bf16"], peak)
-    print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {fraction['mfu_fp32']:.1%} fp32, "
-          f"{fraction['mfu_bf16']:.1%} bf16; {counts['aten_ops_per_step']:,} aten ops ("
+    fraction = machine_fraction(counts, results.get("fp32"), results.get("bf16"), peak)
+    print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {percent(fraction['mfu_fp32'])} fp32, "
+          f"{percent(fraction['mfu_bf16'])} bf16; {counts['aten_ops_per_step']:,} aten ops ("
           f"{counts['kernel_ops_per_step']:,} not views), "
           f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
           f"{counts['peak_live_tensor_gb']:.2f} GB")
     print(json.dumps({**fraction, "benchmark": "controller_step", "preset": args.preset, "cached_tokens": args.cached_tokens, "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
-                      "threads": torch.get_num_threads(), "fp32_s_per_step": round(results["fp32"], 3),
-                      "bf16_s_per_step": round(results["bf16"], 3), "fp32_share": results["fp32_share"],
-                      "bf16_share": results["bf16_share"], "peak_rss_gb": round(rss, 3)}))
+                      "threads": torch.get_num_threads(), **{f"{name}_s_per_step": round(results[name], 3) if name in results else None
+                         for name in ("fp32", "bf16")},
+                      **{f"{name}_share": results.get(f"{name}_share") for name in ("fp32", "bf16")},
+                      "peak_rss_gb": round(rss, 3)}))
 
 
 if __name__ == "__main__":

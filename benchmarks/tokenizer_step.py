@@ -18,7 +18,8 @@ to other processes on a shared machine), ``peak_rss_gb`` and the settings used,
 plus the fraction of the machine the step without LPIPS uses (``_measure.py``):
 ``flops_per_step``, ``matmul_peak_fp32_gflops`` / ``matmul_peak_bf16_gflops``,
 ``mfu_fp32`` / ``mfu_bf16``, ``aten_ops_per_step`` (``kernel_ops_per_step`` of them not views), ``sync_ops_per_step`` and
-``peak_live_tensor_gb``.
+``peak_live_tensor_gb``. ``--precision fp32`` times fp32 only (a CPU without bf16
+units emulates bf16 tens of times slower); what is not timed is ``null``.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import sys
 import time
 
 import torch
-from _measure import instrument, machine_fraction, peaks
+from _measure import PRECISIONS, add_precision_argument, instrument, machine_fraction, peaks, percent
 
 from simulus.nn.perceptual import LPIPS
 from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig
@@ -90,6 +91,7 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="run the decoder's upsample + conv literally instead of as one folded transposed conv",
     )
+    add_precision_argument(parser)
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -103,19 +105,22 @@ def main(argv: list[str] | None = None) -> None:
     peak = peaks()
     print(f"  matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
     counted: dict = {}
-    variants = [("fp32", False, False), ("bf16", False, True)]
+    timed = PRECISIONS[args.precision]
+    variants = [(p, False, p == "bf16") for p in timed]
     if not args.skip_perceptual:
-        variants += [("fp32_perceptual", True, False), ("bf16_perceptual", True, True)]
+        variants += [(f"{p}_perceptual", True, p == "bf16") for p in timed]
     for name, perceptual, bf16 in variants:
         mean, times, loss = time_variant(args.batch, args.steps, perceptual, bf16, fused=not args.unfused,
-                                         counted=counted if name == "fp32" else None)
+                                         counted=counted if name == timed[0] else None)
         result[f"{name}_s_per_step"] = round(mean, 4)
         result[f"{name}_min_s_per_step"] = round(min(times), 4)
         shown = ", ".join(f"{t:.2f}" for t in times)
         print(f"  {name:16s} {mean:7.3f} s/step  (steps: {shown}; loss {loss:.4f})", flush=True)
-    result.update(machine_fraction(counted, float(result["fp32_s_per_step"]), float(result["bf16_s_per_step"]), peak))
-    print(f"  {counted['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {result['mfu_fp32']:.1%} fp32, "
-          f"{result['mfu_bf16']:.1%} bf16; {counted['aten_ops_per_step']:,} aten ops ("
+    for name in ("fp32", "bf16", "fp32_perceptual", "bf16_perceptual"):
+        result.setdefault(f"{name}_s_per_step", None)  # not timed (--precision, --skip-perceptual)
+    result.update(machine_fraction(counted, result.get("fp32_s_per_step"), result.get("bf16_s_per_step"), peak))
+    print(f"  {counted['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {percent(result['mfu_fp32'])} fp32, "
+          f"{percent(result['mfu_bf16'])} bf16; {counted['aten_ops_per_step']:,} aten ops ("
           f"{counted['kernel_ops_per_step']:,} not views), "
           f"{counted['sync_ops_per_step']} host syncs; live tensors peak {counted['peak_live_tensor_gb']:.2f} GB")
     result.update(

@@ -11,6 +11,8 @@ machine the step uses (see ``_measure.py``): ``flops_per_step``,
 right before the step), ``mfu_fp32`` / ``mfu_bf16``, ``aten_ops_per_step`` (``kernel_ops_per_step`` of them not views),
 ``sync_ops_per_step``, ``peak_live_tensor_gb`` (tensors the step creates) and
 ``resident_state_gb`` (parameters, gradients, AdamW state).
+``--precision fp32`` times fp32 only, for a CPU without bf16 units (it emulates bf16
+tens of times slower); what is not timed is ``null`` in the JSON.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import resource
 import time
 
 import torch
-from _measure import instrument, machine_fraction, peaks, state_bytes
+from _measure import PRECISIONS, add_precision_argument, instrument, machine_fraction, peaks, percent, state_bytes
 
 from simulus.modules.optim import OptimConfig, activation_budget_bytes, balanced_micro_batch, make_optimizer
 from simulus.modules.world_model import segment_activation_bytes
@@ -103,6 +105,7 @@ def main() -> None:
                         "automatic choice (1 GB of saved activations on a CPU); -1: the whole batch at once")
     p.add_argument("--checkpointing", action="store_true",
                    help="activation checkpointing per layer (recompute in backward: less memory, more compute)")
+    add_precision_argument(p)
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -125,22 +128,23 @@ def main() -> None:
           f"activation checkpointing {'on' if args.checkpointing else 'off'}")
     peak = peaks()
     print(f"matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
-    fp32 = time_steps(model, opt, data, args.steps, bf16=False, micro=micro)
-    print(f"fp32: {fp32:.2f} s/step")
-    bf16 = time_steps(model, opt, data, args.steps, bf16=True, micro=micro)
-    print(f"bf16 autocast: {bf16:.2f} s/step")
+    seconds = {}
+    for name in PRECISIONS[args.precision]:
+        seconds[name] = time_steps(model, opt, data, args.steps, bf16=name == "bf16", micro=micro)
+        print(f"{'fp32' if name == 'fp32' else 'bf16 autocast'}: {seconds[name]:.2f} s/step")
+    fp32, bf16 = seconds.get("fp32"), seconds.get("bf16")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     counts = instrument(lambda: one_step(model, opt, data, bf16=False, micro=micro))
     fraction = machine_fraction(counts, fp32, bf16, peak)
     fraction["resident_state_gb"] = round(state_bytes(model, optimizers=(opt,)) / 2**30, 3)
-    print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {fraction['mfu_fp32']:.1%} fp32, "
-          f"{fraction['mfu_bf16']:.1%} bf16; {counts['aten_ops_per_step']:,} aten ops ("
+    print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {percent(fraction['mfu_fp32'])} fp32, "
+          f"{percent(fraction['mfu_bf16'])} bf16; {counts['aten_ops_per_step']:,} aten ops ("
           f"{counts['kernel_ops_per_step']:,} not views), "
           f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
           f"{counts['peak_live_tensor_gb']:.2f} GB + {fraction['resident_state_gb']:.2f} GB state, peak RSS {rss:.2f} GB")
     print(json.dumps({**fraction, "benchmark": args.benchmark, "parameters": n_params, "batch": batch, "micro_batch": micro, "blocks": blocks,
                       "tokens_per_block": tokens, "threads": torch.get_num_threads(), "chunk_blocks": args.chunk_blocks,
-                      "activation_checkpointing": args.checkpointing, "fp32_s_per_step": round(fp32, 3), "bf16_s_per_step": round(bf16, 3), "peak_rss_gb": round(rss, 3)}))
+                      "activation_checkpointing": args.checkpointing, "fp32_s_per_step": fp32 and round(fp32, 3), "bf16_s_per_step": bf16 and round(bf16, 3), "peak_rss_gb": round(rss, 3)}))
 
 
 if __name__ == "__main__":
