@@ -172,6 +172,11 @@ def add_precision_argument(parser) -> None:
                         help="precisions to time (default both; fp32 on a CPU that emulates bf16)")
 
 
+def rounded(seconds: float | None, digits: int = 3) -> float | None:
+    """A time for the JSON: rounded, or ``None`` for a precision that was not timed."""
+    return None if seconds is None else round(seconds, digits)
+
+
 def percent(fraction: float | None) -> str:
     """An MFU for the readable lines: ``43.7%``, or ``not timed``."""
     return "not timed" if fraction is None else f"{fraction:.1%}"

@@ -35,7 +35,7 @@ import time
 from contextlib import contextmanager
 
 import torch
-from _measure import PRECISIONS, add_precision_argument, instrument, machine_fraction, peaks, percent
+from _measure import PRECISIONS, add_precision_argument, instrument, machine_fraction, peaks, percent, rounded
 
 from simulus.modules.controller import ControllerModule, ImaginationConfig
 from simulus.modules.optim import OptimConfig, make_optimizer
@@ -151,8 +151,7 @@ def main() -> None:
           f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
           f"{counts['peak_live_tensor_gb']:.2f} GB")
     print(json.dumps({**fraction, "benchmark": "controller_step", "preset": args.preset, "cached_tokens": args.cached_tokens, "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
-                      "threads": torch.get_num_threads(), **{f"{name}_s_per_step": round(results[name], 3) if name in results else None
-                         for name in ("fp32", "bf16")},
+                      "threads": torch.get_num_threads(), **{f"{name}_s_per_step": rounded(results.get(name)) for name in ("fp32", "bf16")},
                       **{f"{name}_share": results.get(f"{name}_share") for name in ("fp32", "bf16")},
                       "peak_rss_gb": round(rss, 3)}))
 

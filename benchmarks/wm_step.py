@@ -23,7 +23,7 @@ import resource
 import time
 
 import torch
-from _measure import PRECISIONS, add_precision_argument, instrument, machine_fraction, peaks, percent, state_bytes
+from _measure import PRECISIONS, add_precision_argument, instrument, machine_fraction, peaks, percent, rounded, state_bytes
 
 from simulus.modules.optim import OptimConfig, activation_budget_bytes, balanced_micro_batch, make_optimizer
 from simulus.modules.world_model import segment_activation_bytes
@@ -144,7 +144,7 @@ def main() -> None:
           f"{counts['peak_live_tensor_gb']:.2f} GB + {fraction['resident_state_gb']:.2f} GB state, peak RSS {rss:.2f} GB")
     print(json.dumps({**fraction, "benchmark": args.benchmark, "parameters": n_params, "batch": batch, "micro_batch": micro, "blocks": blocks,
                       "tokens_per_block": tokens, "threads": torch.get_num_threads(), "chunk_blocks": args.chunk_blocks,
-                      "activation_checkpointing": args.checkpointing, "fp32_s_per_step": fp32 and round(fp32, 3), "bf16_s_per_step": bf16 and round(bf16, 3), "peak_rss_gb": round(rss, 3)}))
+                      "activation_checkpointing": args.checkpointing, "fp32_s_per_step": rounded(fp32), "bf16_s_per_step": rounded(bf16), "peak_rss_gb": round(rss, 3)}))
 
 
 if __name__ == "__main__":

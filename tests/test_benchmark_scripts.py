@@ -9,22 +9,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_controller_step_suite_dmc_preset_reports_its_json():
-    out = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "controller_step.py"), "--preset", "suite-dmc",
-         "--batch", "2", "--burn-in", "2", "--horizon", "2", "--steps", "1", "--threads", "1"],
-        capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
-    assert out.returncode == 0, out.stderr[-2000:]
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    assert result["preset"] == "suite-dmc" and result["horizon"] == 2 and result["frames_per_segment"] == 3
-    assert result["fp32_s_per_step"] > 0 and result["flops_per_step"] > 0 and result["sync_ops_per_step"] == 0
-
-
 def _last_json(args: list[str]) -> dict:
+    """Run a benchmark script (args after the interpreter) and read its last-line JSON."""
     out = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=600,
                          env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_controller_step_suite_dmc_preset_reports_its_json():
+    result = _last_json([str(ROOT / "benchmarks" / "controller_step.py"), "--preset", "suite-dmc",
+                         "--batch", "2", "--burn-in", "2", "--horizon", "2", "--steps", "1", "--threads", "1"])
+    assert result["preset"] == "suite-dmc" and result["horizon"] == 2 and result["frames_per_segment"] == 3
+    assert result["fp32_s_per_step"] > 0 and result["flops_per_step"] > 0 and result["sync_ops_per_step"] == 0
 
 
 def test_step_benchmarks_time_fp32_alone_for_a_cpu_that_emulates_bf16():
