@@ -22,6 +22,9 @@ PER_TASK = {
     ("model", "schedule", "collection_epochs"), ("model", "schedule", "critic_warmup_epochs"),
     ("model", "world_model", "context"), ("model", "controller", "shared_backbone"),
     ("model", "imagination", "horizon"), ("model", "imagination", "reward_intrinsic"),
+    ("model", "imagination", "reward_extrinsic"),
+    ("model", "schedule", "tokenizer", "start_after"), ("model", "schedule", "world_model", "start_after"),
+    ("model", "schedule", "controller", "start_after"),
 }
 
 

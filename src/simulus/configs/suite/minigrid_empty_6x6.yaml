@@ -16,3 +16,13 @@ data:
 model:
   schedule:
     collection_epochs: 50   # 50 x 400 = 20K env steps
+    # Like Craftax (configs/craftax.yaml: controller from epoch 300 of 10000, rewards
+    # weighted 100 : 1), a sparse reward that ends the episode: the controller starts
+    # after 10 epochs (4K steps) of random play, so that the world model has trained
+    # 360 updates on the few successes stored (6-9 by then) before the policy moves
+    # away from them; and a success outweighs the ensemble's JSD, which is positive on
+    # every step and so pays for not ending an episode (0.014 a step: 4.7 at gamma
+    # 0.997 against a success's reward of at most 1).
+    controller: {start_after: 10}
+  imagination:
+    reward_extrinsic: 100.0
