@@ -1,0 +1,103 @@
+"""Does a run's world model see the rewards and terminations stored in its own replay?
+
+    python benchmarks/reward_probe.py --config configs/suite/minigrid_empty_6x6.yaml \\
+        --checkpoint runs/suite/minigrid_empty_6x6/seed_0/checkpoints/last.ckpt
+
+Loads the checkpoint with its replay (``simulus.visualize.load_run``), runs the world
+model on segments of ``--segment`` blocks that end at each stored step with a non-zero
+reward, at each terminal step, and at ``--others`` uniformly drawn other steps, and
+reads its reward prediction and termination probability at the segment's last step.
+A sparse-reward task whose controller starts before the world model predicts its rare
+rewards learns from imagined episodes without them (README, the MiniGrid diagnosis).
+
+Prints readable lines, then as the LAST line one JSON object: ``steps``,
+``rewarded_steps``, ``terminal_steps`` and, for ``rewarded`` / ``terminal`` / ``other``
+steps, ``count``, ``reward_true_mean``, ``reward_pred_mean`` / ``_min`` / ``_max``,
+``reward_mae``, ``p_terminal_mean`` / ``_min`` / ``_max`` (null where there are none).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from simulus.visualize import load_run
+
+
+@torch.no_grad()
+def predict_at(agent, buffer, ends: np.ndarray, segment: int, chunk: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(predicted reward, termination probability, stored reward) at each step of ``ends``,
+    each seen as the last block of a segment of up to ``segment`` blocks of its episode."""
+    wm = agent.world_model
+    net = wm.net
+    starts_all = buffer.data["episode_start"][: len(buffer)]
+    preds, probs, trues = [], [], []
+    for i in range(0, len(ends), chunk):
+        end = ends[i:i + chunk]
+        start = np.maximum(end - segment + 1, starts_all[end])
+        idx = start[:, None] + np.arange(segment)
+        mask = idx <= end[:, None]
+        batch = buffer._gather(np.minimum(idx, end[:, None]), mask)
+        obs_tokens, actions, rewards, _, _, codebook = wm._inputs(batch)
+        pop = net.backbone(net.embedding(obs_tokens, actions, codebook), pop="blocks", hidden=False).pop
+        latent = pop[:, 1:, -1]  # block t's reward and termination come from POP call t + 1 (SPEC 3)
+        rows, last = torch.arange(len(end)), torch.from_numpy(end - start)
+        preds.append(net.regression.predict(net.reward_head(latent[rows, last])))
+        probs.append(torch.softmax(net.termination_head(latent[rows, last]).float(), -1)[:, 1])
+        trues.append(rewards[rows, last].float())
+    if not preds:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    return tuple(torch.cat(x).numpy() for x in (preds, probs, trues))
+
+
+def summary(pred: np.ndarray, p_term: np.ndarray, true: np.ndarray) -> dict:
+    if pred.size == 0:
+        return {"count": 0, **{k: None for k in ("reward_true_mean", "reward_pred_mean", "reward_pred_min",
+                                                  "reward_pred_max", "reward_mae", "p_terminal_mean",
+                                                  "p_terminal_min", "p_terminal_max")}}
+    r = lambda x: round(float(x), 4)  # noqa: E731
+    return {"count": int(pred.size), "reward_true_mean": r(true.mean()), "reward_pred_mean": r(pred.mean()),
+            "reward_pred_min": r(pred.min()), "reward_pred_max": r(pred.max()), "reward_mae": r(np.abs(pred - true).mean()),
+            "p_terminal_mean": r(p_term.mean()), "p_terminal_min": r(p_term.min()), "p_terminal_max": r(p_term.max())}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", required=True, help="the run's config (its task file, or <run>/config.yaml)")
+    p.add_argument("--checkpoint", required=True, help="<run>/checkpoints/<file>.ckpt; the replay is read from <run>/replay")
+    p.add_argument("--segment", type=int, default=10, help="blocks of context, the probed step last (default 10)")
+    p.add_argument("--others", type=int, default=200, help="other steps drawn uniformly (default 200)")
+    p.add_argument("--seed", type=int, default=0)
+    args, overrides = p.parse_known_args(argv)  # the rest: the run's config overrides, e.g. --model.x 1
+    if not Path(args.checkpoint).is_file():
+        raise SystemExit(f"reward_probe: no checkpoint at {args.checkpoint}")
+    torch.set_num_threads(1)
+    agent, dm = load_run(args.config, args.checkpoint, *overrides)
+    buffer = dm.buffer
+    n = len(buffer)
+    reward = buffer.data["reward"][:n]
+    terminal = np.asarray(buffer.data["terminated"][:n], dtype=bool)
+    rewarded = np.nonzero(reward != 0)[0]
+    terminals = np.nonzero(terminal)[0]
+    rest = np.nonzero((reward == 0) & ~terminal)[0]
+    others = np.random.default_rng(args.seed).choice(rest, min(args.others, rest.size), replace=False) if rest.size else rest
+    out = {"steps": n, "rewarded_steps": int(rewarded.size), "terminal_steps": int(terminals.size)}
+    for name, ends in (("rewarded", rewarded), ("terminal", terminals), ("other", np.sort(others))):
+        out[name] = summary(*predict_at(agent, buffer, ends, args.segment))
+        s = out[name]
+        line = f"{name:>9}: {s['count']:>6} steps"
+        if s["count"]:
+            line += (f", reward true {s['reward_true_mean']:.3f} predicted {s['reward_pred_mean']:.3f} "
+                     f"({s['reward_pred_min']:.3f}..{s['reward_pred_max']:.3f}, MAE {s['reward_mae']:.3f}), "
+                     f"p(terminal) {s['p_terminal_mean']:.3f} ({s['p_terminal_min']:.3f}..{s['p_terminal_max']:.3f})")
+        print(line)
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
