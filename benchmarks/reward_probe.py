@@ -54,15 +54,22 @@ def predict_at(agent, buffer, ends: np.ndarray, segment: int, chunk: int = 64) -
     return tuple(torch.cat(x).numpy() for x in (preds, probs, trues))
 
 
+STATS = {  # name -> f(predicted reward, p(terminal), stored reward) over a group of steps
+    "reward_true_mean": lambda pred, term, true: true.mean(),
+    "reward_pred_mean": lambda pred, term, true: pred.mean(),
+    "reward_pred_min": lambda pred, term, true: pred.min(),
+    "reward_pred_max": lambda pred, term, true: pred.max(),
+    "reward_mae": lambda pred, term, true: np.abs(pred - true).mean(),
+    "p_terminal_mean": lambda pred, term, true: term.mean(),
+    "p_terminal_min": lambda pred, term, true: term.min(),
+    "p_terminal_max": lambda pred, term, true: term.max(),
+}
+
+
 def summary(pred: np.ndarray, p_term: np.ndarray, true: np.ndarray) -> dict:
-    if pred.size == 0:
-        return {"count": 0, **{k: None for k in ("reward_true_mean", "reward_pred_mean", "reward_pred_min",
-                                                  "reward_pred_max", "reward_mae", "p_terminal_mean",
-                                                  "p_terminal_min", "p_terminal_max")}}
-    r = lambda x: round(float(x), 4)  # noqa: E731
-    return {"count": int(pred.size), "reward_true_mean": r(true.mean()), "reward_pred_mean": r(pred.mean()),
-            "reward_pred_min": r(pred.min()), "reward_pred_max": r(pred.max()), "reward_mae": r(np.abs(pred - true).mean()),
-            "p_terminal_mean": r(p_term.mean()), "p_terminal_min": r(p_term.min()), "p_terminal_max": r(p_term.max())}
+    """``count`` and :data:`STATS` of one group of steps (``None`` each for an empty group)."""
+    return {"count": int(pred.size),
+            **{k: round(float(f(pred, p_term, true)), 4) if pred.size else None for k, f in STATS.items()}}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -86,8 +93,11 @@ def main(argv: list[str] | None = None) -> dict:
     rest = np.nonzero((reward == 0) & ~terminal)[0]
     others = np.random.default_rng(args.seed).choice(rest, min(args.others, rest.size), replace=False) if rest.size else rest
     out = {"steps": n, "rewarded_steps": int(rewarded.size), "terminal_steps": int(terminals.size)}
-    for name, ends in (("rewarded", rewarded), ("terminal", terminals), ("other", np.sort(others))):
-        out[name] = summary(*predict_at(agent, buffer, ends, args.segment))
+    probed = np.union1d(np.union1d(rewarded, terminals), others)  # sorted; a step in two groups is run once
+    predicted = predict_at(agent, buffer, probed, args.segment)
+    for name, ends in (("rewarded", rewarded), ("terminal", terminals), ("other", others)):
+        rows = np.searchsorted(probed, ends)
+        out[name] = summary(*(x[rows] for x in predicted))
         s = out[name]
         line = f"{name:>9}: {s['count']:>6} steps"
         if s["count"]:

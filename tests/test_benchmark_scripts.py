@@ -37,22 +37,14 @@ def test_step_benchmarks_time_fp32_alone_for_a_cpu_that_emulates_bf16():
     assert tok["bf16_s_per_step"] is None and tok["mfu_bf16"] is None and tok["fp32_perceptual_s_per_step"] is None
 
 
-def test_reward_probe_reads_a_runs_checkpoint_and_replay(tmp_path):
-    """benchmarks/reward_probe.py on a 3-epoch CartPole run: every stored step is rewarded
-    (CartPole pays 1 a step), so the 'other' group is empty and reads null."""
-    from simulus.cli import SimulusCLI
-
-    tiny = ["--model.schedule.env_steps_per_epoch", "40", "--model.schedule.collection_epochs", "3",
-            "--model.schedule.world_model", "{steps: 2, batch_size: 4, start_after: 1}",
-            "--model.schedule.controller", "{steps: 2, batch_size: 4, start_after: 2}",
-            "--model.imagination.burn_in", "2", "--model.imagination.horizon", "3"]
-    config = str(ROOT / "configs" / "suite" / "cartpole.yaml")
-    SimulusCLI(args=["fit", "--config", config, "--trainer.default_root_dir", str(tmp_path), "--trainer.max_epochs", "3",
-                     "--trainer.enable_progress_bar", "false", "--trainer.logger", "false", "--trainer.callbacks", "[]",
-                     *tiny])
-    result = _last_json([str(ROOT / "benchmarks" / "reward_probe.py"), "--config", config,
-                         "--checkpoint", str(tmp_path / "checkpoints" / "last.ckpt"), "--segment", "4", *tiny])
-    assert result["steps"] == 120 and result["rewarded_steps"] == 120 and result["terminal_steps"] >= 1
-    assert result["rewarded"]["count"] == 120 and result["rewarded"]["reward_true_mean"] == 1.0
+def test_reward_probe_reads_a_runs_checkpoint_and_replay(fit_tiny, tiny_config, tmp_path):
+    """benchmarks/reward_probe.py on a tiny CartPole run (2 epochs of 40 steps): every stored
+    step is rewarded (CartPole pays 1 a step), so the 'other' group is empty and reads null."""
+    fit_tiny("--trainer.callbacks", "[]", "--trainer.logger", "false")
+    result = _last_json([str(ROOT / "benchmarks" / "reward_probe.py"), "--config", tiny_config,
+                         "--checkpoint", str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "--segment", "4"])
+    assert result["steps"] == 80 and result["rewarded_steps"] == 80 and result["terminal_steps"] >= 1
+    assert result["rewarded"]["count"] == 80 and result["rewarded"]["reward_true_mean"] == 1.0
+    assert result["terminal"]["count"] == result["terminal_steps"]
     assert 0.0 <= result["terminal"]["p_terminal_min"] <= result["terminal"]["p_terminal_max"] <= 1.0
     assert result["other"]["count"] == 0 and result["other"]["reward_pred_mean"] is None
