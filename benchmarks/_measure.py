@@ -47,15 +47,30 @@ def matmul_peak_gflops(dtype: torch.dtype, n: int = 4096, reps: int = 3, budget_
     """Best-of-``reps`` GFLOP/s of an ``n x n`` matmul in ``dtype`` on the CPU.
 
     On a CPU without matrix units for ``dtype`` (bf16 on an AVX2-only machine runs
-    emulated, some 20x slower than fp32) one 4096 product can take a minute, so ``n`` is
-    halved (not below 1024) until a product is estimated, from a 1024 one, to take at most
-    ``budget_s``. A smaller product reads a little lower than the large-matrix peak."""
-    small = 1024
-    a, b = torch.randn(small, small, dtype=dtype), torch.randn(small, small, dtype=dtype)
-    a @ b  # warm-up
-    t0 = time.perf_counter()
-    a @ b
-    small_s = time.perf_counter() - t0
+    emulated, some 80x slower than fp32) one 4096 product can take a minute, so ``n`` is
+    halved until a product is estimated to take at most ``budget_s``. The estimate comes
+    from a probe product that grows from 256 to 1024 while a doubled probe is estimated
+    to take at most ``budget_s / 4``. A dtype whose probe stops below 1024 (emulated) is
+    measured at the probe's size, 256 or 512, in about a second; a fast one is probed at
+    1024 and measured at the largest ``n`` within ``budget_s``, as before. Another size
+    reads another rate (on an AVX2 CPU emulated bf16 reads 1.35 GFLOP/s at 512 and 0.95 at
+    1024), so compare peaks measured at the same ``n``."""
+
+    def timed(a, b) -> float:
+        t0 = time.perf_counter()
+        a @ b
+        return time.perf_counter() - t0
+
+    small = 256
+    while True:
+        a, b = torch.randn(small, small, dtype=dtype), torch.randn(small, small, dtype=dtype)
+        a @ b  # warm-up
+        small_s = timed(a, b)
+        if small >= 1024 or small_s * 8 > budget_s / 4:
+            break
+        small *= 2
+    if small < 1024:  # emulated: measured at the probe's size
+        n = small
     while n > small and small_s * (n / small) ** 3 > budget_s:
         n //= 2
     if n != small:
@@ -63,9 +78,7 @@ def matmul_peak_gflops(dtype: torch.dtype, n: int = 4096, reps: int = 3, budget_
         a @ b  # warm-up
     best = small_s if n == small else float("inf")
     for _ in range(reps):
-        t0 = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, timed(a, b))
     return 2 * n**3 / best / 1e9
 
 

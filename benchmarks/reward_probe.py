@@ -33,21 +33,16 @@ def predict_at(agent, buffer, ends: np.ndarray, segment: int, chunk: int = 64) -
     """(predicted reward, termination probability, stored reward) at each step of ``ends``,
     each seen as the last block of a segment of up to ``segment`` blocks of its episode."""
     wm = agent.world_model
-    net = wm.net
     starts_all = buffer.data["episode_start"][: len(buffer)]
     preds, probs, trues = [], [], []
     for i in range(0, len(ends), chunk):
         end = ends[i:i + chunk]
         start = np.maximum(end - segment + 1, starts_all[end])
-        idx = start[:, None] + np.arange(segment)
-        mask = idx <= end[:, None]
-        batch = buffer._gather(np.minimum(idx, end[:, None]), mask)
-        obs_tokens, actions, rewards, _, _, codebook = wm._inputs(batch)
-        pop = net.backbone(net.embedding(obs_tokens, actions, codebook), pop="blocks", hidden=False).pop
-        latent = pop[:, 1:, -1]  # block t's reward and termination come from POP call t + 1 (SPEC 3)
+        obs_tokens, actions, rewards, _, _, codebook = wm.inputs(buffer.segments(start, segment, ends=end))
+        reward, done_prob = wm.net.predict_blocks(obs_tokens, actions, codebook)
         rows, last = torch.arange(len(end)), torch.from_numpy(end - start)
-        preds.append(net.regression.predict(net.reward_head(latent[rows, last])))
-        probs.append(torch.softmax(net.termination_head(latent[rows, last]).float(), -1)[:, 1])
+        preds.append(reward[rows, last])
+        probs.append(done_prob[rows, last])
         trues.append(rewards[rows, last].float())
     if not preds:
         return np.zeros(0), np.zeros(0), np.zeros(0)

@@ -32,6 +32,17 @@ def test_segments_are_padded_after_the_episode_end():
     assert batch["rewards"][batch["mask"] == 0].abs().sum() == 0
 
 
+def test_segments_at_given_starts_stop_at_the_episode_end_or_at_given_ends():
+    buf = _buffer()  # episodes [0, 5), [5, 8), [8, 15); step t stores vector (t, episode)
+    batch = buf.segments(np.array([3, 6, 9]), 4)
+    assert batch["obs"]["vector"][:, :, 0].tolist() == [[3, 4, 4, 4], [6, 7, 7, 7], [9, 10, 11, 12]]
+    assert batch["mask"].tolist() == [[1, 1, 0, 0], [1, 1, 0, 0], [1, 1, 1, 1]]
+    assert batch["rewards"].tolist() == [[3, 4, 0, 0], [6, 7, 0, 0], [9, 10, 11, 12]]
+    cut = buf.segments(np.array([3, 9]), 4, ends=np.array([3, 10]))
+    assert cut["obs"]["vector"][:, :, 0].tolist() == [[3, 3, 3, 3], [9, 10, 10, 10]]
+    assert cut["mask"].tolist() == [[1, 0, 0, 0], [1, 1, 0, 0]]
+
+
 def test_burn_in_segments_are_padded_before_the_episode_start():
     buf = _buffer()
     batch = buf.sample_burn_in(64, 5, context=2)

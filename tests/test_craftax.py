@@ -2,9 +2,10 @@
 
 Everything but the missing-extra test is skipped unless the optional extra is
 installed (``pip install 'simulus[craftax]'``). One environment is shared by
-the whole module: compiling craftax's reset and step takes about a minute on a
-CPU the first time; later runs load them from the persistent JAX compilation
-cache (``~/.cache/simulus/jax`` or ``$SIMULUS_JAX_CACHE``) in a few seconds.
+the whole module (every env of a process shares the jitted reset and step):
+compiling them takes about a minute on a CPU the first time; later runs load them
+from the persistent JAX compilation cache (``~/.cache/simulus/jax`` or
+``$SIMULUS_JAX_CACHE``) in a few seconds.
 """
 
 from __future__ import annotations
@@ -177,3 +178,23 @@ def test_spec_recreates_the_env(env):
             np.testing.assert_array_equal(first[key], again[key])
     finally:
         rebuilt.close()
+
+
+def test_envs_share_the_jitted_game_and_keep_their_own_worlds(env):
+    """A second env (an evaluation builds ``num_envs`` of them) reuses the first one's traced
+    reset and step, and interleaving the two gives each the stream it gives alone."""
+    other = make_craftax_env(seed=1)
+    try:
+        assert other._step_fn is env._step_fn and other._reset_fn is env._reset_fn
+        actions = [5, 1, 3, 5, 2]
+        alone = [env.reset(seed=11)[0]] + [env.step(a)[0] for a in actions]
+        mine, theirs = [env.reset(seed=11)[0]], [other.reset(seed=12)[0]]
+        for a in actions:
+            mine.append(env.step(a)[0])
+            theirs.append(other.step(4)[0])
+        for a, b in zip(alone, mine):
+            for key in a:
+                np.testing.assert_array_equal(a[key], b[key])
+        assert not np.array_equal(mine[0]["grid"], theirs[0]["grid"])
+    finally:
+        other.close()

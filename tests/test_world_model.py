@@ -68,6 +68,24 @@ def test_spec3b_reward_and_termination_follow_the_action_of_their_block(key):
     assert g[:, t + 1:].sum() == 0  # nothing of later blocks
 
 
+def test_spec3_teacher_forced_block_predictions_equal_the_imagination_steps():
+    """``WorldModel.predict_blocks`` (all blocks of real segments in one parallel pass, as
+    training reads them) gives, at block t, the reward and termination probability that
+    ``WorldModel.step`` gives when the same blocks are fed one at a time."""
+    nets = _nets()
+    wm = nets.world_model.eval()
+    tokens, act_tok, _ = _batch(nets)
+    reward, done = wm.predict_blocks(tokens, act_tok)
+    assert reward.shape == done.shape == (4, 5) and ((done >= 0) & (done <= 1)).all()
+    state = None
+    for t in range(5):
+        step = wm.step(state, {k: v[:, t] for k, v in tokens.items()}, act_tok[:, t])
+        torch.testing.assert_close(step.reward, reward[:, t], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(step.done_prob, done[:, t], rtol=1e-4, atol=1e-5)
+        state = step.state
+    assert reward.std() > 0  # the check compares something that varies
+
+
 def test_spec3b_observation_loss_does_not_see_its_target():
     nets = _nets(context=3)
     tokens, act_tok, _ = _batch(nets)
@@ -242,7 +260,7 @@ def test_micro_batch_is_chosen_from_the_activation_budget_and_leaves_the_rngs_al
                      "grid": torch.zeros(6, 5, 2, 2, 2, dtype=torch.long)},
              "actions": acts, "rewards": torch.zeros(6, 5), "terminated": torch.zeros(6, 5), "mask": torch.ones(6, 5)}
     module = WorldModelModule(nets.world_model, OptimConfig(), nets.tokenizer, nets.action_tokenizer)
-    inputs = module._inputs(batch)
+    inputs = module.inputs(batch)
     seg = saved_activation_bytes(lambda: nets.world_model({k: v[:1] for k, v in inputs[0].items()}, inputs[1][:1],
                                                           inputs[2][:1], inputs[3][:1], inputs[4][:1]),
                                  nets.world_model)

@@ -240,12 +240,20 @@ class ReplayBuffer:
     def sample_segments(self, n: int, length: int, prioritized: bool | None = None,
                         generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         starts = self.sample_starts(n, prioritized, generator)
-        idx = starts[:, None] + np.arange(length)
-        end = self._episode_end(starts)[:, None]
-        mask = idx <= end
-        batch = self._gather(np.minimum(idx, end), mask)
+        batch = self.segments(starts, length)
         batch["indices"] = torch.from_numpy(starts)
         return batch
+
+    def segments(self, starts: np.ndarray, length: int, ends: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+        """The ``length`` stored steps from each of ``starts`` (a world-model batch: obs,
+        actions, rewards, terminated, mask, frame_indices), padded (mask 0, the last real
+        step repeated) past each segment's last step: ``ends``, or by default the end of its
+        start's episode (the newest step for an episode still open)."""
+        starts = np.asarray(starts)
+        idx = starts[:, None] + np.arange(length)
+        end = (self._episode_end(starts) if ends is None else np.asarray(ends))[:, None]
+        mask = idx <= end
+        return self._gather(np.minimum(idx, end), mask)
 
     def sample_burn_in(self, n: int, length: int, context: int) -> dict[str, torch.Tensor]:
         """``length`` steps ending at a uniformly drawn index that has at least

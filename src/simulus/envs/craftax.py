@@ -56,7 +56,9 @@ boss; ``truncated`` when craftax's step limit (``EnvParams.max_timesteps``,
 JAX compilation
 ---------------
 ``reset`` and ``step`` are each one jitted function (game logic, observation
-rendering and the token split together), compiled on first use. The
+rendering and the token split together), compiled on first use and shared by
+every environment of the same layout in the process (each new one would
+otherwise trace and lower both again: seconds a pair). The
 persistent JAX compilation cache is enabled (``cache_dir``, else
 ``$SIMULUS_JAX_CACHE``, else ``~/.cache/simulus/jax``) so later processes load
 the compiled programs from disk instead of compiling again.
@@ -167,6 +169,73 @@ def _check_layout(constants, get_map_obs_shape, env, params) -> None:
         raise RuntimeError(f"unsupported craftax observation layout ({details})")
 
 
+_GAMES: dict[tuple[str, bool], tuple] = {}
+
+
+def _game(env_id: str, light_from_state: bool) -> tuple:
+    """``(craftax env, its default params, jitted reset, jitted step)`` for one layout, built
+    once per process and shared by every :class:`CraftaxEnv` of that layout. The game is
+    functional (its state lives in the pytree each call returns), so sharing is safe; it
+    spares each new environment (every evaluation builds ``num_envs`` of them) the JAX
+    tracing and lowering of both functions, several seconds a pair even when the
+    persistent compilation cache holds the compiled programs."""
+    key = (env_id, light_from_state)
+    if key not in _GAMES:
+        jax, jnp, constants, _, make_from_name = _import_craftax()
+        env = make_from_name(env_id, auto_reset=False)
+        params = env.default_params
+        _GAMES[key] = (env, params, *_jitted(jax, jnp, constants, env, params, light_from_state))
+    return _GAMES[key]
+
+
+def _jitted(jax, jnp, constants, env, params, light_from_state: bool):
+    """Reset and step functions that also split the observation, jitted (compiled on first use)."""
+    map_size = int(np.prod(MAP_SHAPE)) * CELL_CHANNELS
+    view = jnp.array(MAP_SHAPE, dtype=jnp.int32)
+    pad = constants.MAX_OBS_DIM + 2
+
+    def split(flat, state):
+        cells = flat[:map_size].reshape(*MAP_SHAPE, CELL_CHANNELS)
+        b0, i0, m0 = NUM_BLOCK_TYPES, NUM_BLOCK_TYPES + NUM_ITEM_TYPES, CELL_CHANNELS - 1
+        block = jnp.argmax(cells[..., :b0], axis=-1)
+        item = jnp.argmax(cells[..., b0:i0], axis=-1)
+        mobs = cells[..., i0:m0]
+        mob = jnp.where(mobs.max(axis=-1) > 0, jnp.argmax(mobs, axis=-1) + 1, 0)
+        mob = jnp.minimum(mob, NUM_MOB_CHANNELS - 1)
+        lit = cells[..., m0] > 0
+        if light_from_state:
+            padded = jnp.pad(state.light_map[state.player_level], pad, constant_values=0.0)
+            corner = state.player_position - view // 2 + pad
+            light = jax.lax.dynamic_slice(padded, corner, MAP_SHAPE)
+            level = jnp.clip(jnp.floor(light / LIGHT_STEP), 0, NUM_LIGHT_LEVELS - 1).astype(jnp.int32)
+            level = jnp.where(lit, jnp.maximum(level, 1), 0)
+        else:
+            level = jnp.where(lit, NUM_LIGHT_LEVELS - 1, 0)
+        grid = jnp.stack([block, item, mob, level], axis=-1).astype(jnp.int32)
+
+        features = flat[map_size:]
+        direction = jnp.argmax(features[DIRECTION_OFFSET : DIRECTION_OFFSET + NUM_DIRECTIONS])[None]
+        vector = jnp.concatenate(
+            [features[:DIRECTION_OFFSET], features[DIRECTION_OFFSET + NUM_DIRECTIONS :]]
+        ).astype(jnp.float32)
+        return grid, direction.astype(jnp.int32), vector
+
+    def reset_fn(key):
+        key, sub = jax.random.split(key)
+        flat, state = env.reset(sub, params)
+        return key, state, split(flat, state), state.achievements
+
+    def step_fn(key, state, action):
+        key, sub = jax.random.split(key)
+        flat, state, reward, done, _ = env.step(sub, state, action, params)
+        timeout = state.timestep >= params.max_timesteps
+        terminated = done & ((state.player_health <= 0) | ~timeout)
+        truncated = done & ~terminated
+        return key, state, split(flat, state), reward, terminated, truncated, state.achievements
+
+    return jax.jit(reset_fn), jax.jit(step_fn)
+
+
 class CraftaxEnv(gym.Env):
     """``Craftax-Symbolic-v1`` with a ``grid`` / ``categorical`` / ``vector`` observation.
 
@@ -189,13 +258,12 @@ class CraftaxEnv(gym.Env):
     ) -> None:
         if env_id not in CRAFTAX_ENV_IDS:
             raise ValueError(f"unsupported Craftax env id {env_id!r}; supported: {', '.join(CRAFTAX_ENV_IDS)}")
-        jax, jnp, constants, get_map_obs_shape, make_from_name = _import_craftax()
+        jax, _, constants, get_map_obs_shape, _ = _import_craftax()
         self.env_id = env_id
         self.light_from_state = bool(light_from_state)
         self.cache_dir = _enable_compilation_cache(jax, cache_dir)
         self._jax = jax
-        self._env = make_from_name(env_id, auto_reset=False)
-        self._params = self._env.default_params
+        self._env, self._params, self._reset_fn, self._step_fn = _game(env_id, self.light_from_state)
         _check_layout(constants, get_map_obs_shape, self._env, self._params)
         self._achievement_names = tuple(a.name.lower() for a in constants.Achievement)
 
@@ -210,60 +278,9 @@ class CraftaxEnv(gym.Env):
         )
         self.action_space = spaces.Discrete(CRAFTAX_NUM_ACTIONS)
 
-        self._reset_fn, self._step_fn = self._build_jitted(jax, jnp, constants)
         self._key = jax.random.PRNGKey(self._draw_seed(seed))
         self._state = None
         self._needs_reset = True
-
-    # ------------------------------------------------------------------ JAX
-    def _build_jitted(self, jax, jnp, constants):
-        """Compile-once reset and step functions that also split the observation."""
-        env, params = self._env, self._params
-        map_size = int(np.prod(MAP_SHAPE)) * CELL_CHANNELS
-        view = jnp.array(MAP_SHAPE, dtype=jnp.int32)
-        pad = constants.MAX_OBS_DIM + 2
-        light_from_state = self.light_from_state
-
-        def split(flat, state):
-            cells = flat[:map_size].reshape(*MAP_SHAPE, CELL_CHANNELS)
-            b0, i0, m0 = NUM_BLOCK_TYPES, NUM_BLOCK_TYPES + NUM_ITEM_TYPES, CELL_CHANNELS - 1
-            block = jnp.argmax(cells[..., :b0], axis=-1)
-            item = jnp.argmax(cells[..., b0:i0], axis=-1)
-            mobs = cells[..., i0:m0]
-            mob = jnp.where(mobs.max(axis=-1) > 0, jnp.argmax(mobs, axis=-1) + 1, 0)
-            mob = jnp.minimum(mob, NUM_MOB_CHANNELS - 1)
-            lit = cells[..., m0] > 0
-            if light_from_state:
-                padded = jnp.pad(state.light_map[state.player_level], pad, constant_values=0.0)
-                corner = state.player_position - view // 2 + pad
-                light = jax.lax.dynamic_slice(padded, corner, MAP_SHAPE)
-                level = jnp.clip(jnp.floor(light / LIGHT_STEP), 0, NUM_LIGHT_LEVELS - 1).astype(jnp.int32)
-                level = jnp.where(lit, jnp.maximum(level, 1), 0)
-            else:
-                level = jnp.where(lit, NUM_LIGHT_LEVELS - 1, 0)
-            grid = jnp.stack([block, item, mob, level], axis=-1).astype(jnp.int32)
-
-            features = flat[map_size:]
-            direction = jnp.argmax(features[DIRECTION_OFFSET : DIRECTION_OFFSET + NUM_DIRECTIONS])[None]
-            vector = jnp.concatenate(
-                [features[:DIRECTION_OFFSET], features[DIRECTION_OFFSET + NUM_DIRECTIONS :]]
-            ).astype(jnp.float32)
-            return grid, direction.astype(jnp.int32), vector
-
-        def reset_fn(key):
-            key, sub = jax.random.split(key)
-            flat, state = env.reset(sub, params)
-            return key, state, split(flat, state), state.achievements
-
-        def step_fn(key, state, action):
-            key, sub = jax.random.split(key)
-            flat, state, reward, done, _ = env.step(sub, state, action, params)
-            timeout = state.timestep >= params.max_timesteps
-            terminated = done & ((state.player_health <= 0) | ~timeout)
-            truncated = done & ~terminated
-            return key, state, split(flat, state), reward, terminated, truncated, state.achievements
-
-        return jax.jit(reset_fn), jax.jit(step_fn)
 
     # ------------------------------------------------------------- helpers
     @staticmethod

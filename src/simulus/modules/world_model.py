@@ -31,13 +31,13 @@ class WorldModelModule(PhaseModule):
 
     def compute_loss(self, batch: dict) -> StepOutput:
         """Losses on a batch of segments; ``per_sample_loss`` is each segment's priority (SPEC 5)."""
-        return self.net(*self._inputs(batch))
+        return self.net(*self.inputs(batch))
 
     def backward_step(self, batch: dict, backward: Callable[[torch.Tensor], None]) -> StepOutput:
         """The batch's losses, with ``backward`` called on them: in micro-batches of
         ``optim.micro_batch`` segments (0: as many as fit the activation budget) when
         that is fewer than the batch, else on the whole batch (:meth:`WorldModel.accumulate`)."""
-        inputs = self._inputs(batch)
+        inputs = self.inputs(batch)
         micro = self.micro_batch_for(inputs)
         if micro >= inputs[-2].shape[0]:
             out = self.net(*inputs)
@@ -88,7 +88,9 @@ class WorldModelModule(PhaseModule):
             new_groups.append({**saved, "params": ids})
         return {"state": new_state, "param_groups": new_groups}
 
-    def _inputs(self, batch: dict) -> tuple:
+    def inputs(self, batch: dict) -> tuple:
+        """The world model's arguments for a replay batch (:meth:`ReplayBuffer.segments`):
+        (obs tokens, action tokens, rewards, terminated, mask, codebook)."""
         obs_tokens = self.world.encode(batch["obs"], batch.get("obs_tokens"))
         return (obs_tokens, self.world.action_tokens(batch["actions"]), batch["rewards"], batch["terminated"],
                 batch["mask"], self.world.current_codebook())

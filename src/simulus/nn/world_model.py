@@ -402,6 +402,23 @@ class WorldModel(nn.Module):
             per_sample = per_sample.index_copy(0, rows, out.per_sample_loss)
         return StepOutput(loss, logs, per_sample)
 
+    # --------------------------------------------------------------- predictions
+    def readout(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(predicted reward, termination probability) from POP output latents (..., d): the
+        last output of the POP call after a block reads that block's reward and termination
+        (SPEC 3)."""
+        reward = self.regression.predict(self.reward_head(latent))
+        done_prob = self.termination_head(latent).float().softmax(-1)[..., 1]
+        return reward, done_prob
+
+    @torch.no_grad()
+    def predict_blocks(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor,
+                       codebook: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Teacher-forced (predicted reward, termination probability) of every block of real
+        segments (tokens (B, T, ...)), each (B, T), as training reads them (:meth:`forward`)."""
+        pop = self.backbone(self.embedding(obs_tokens, action_tokens, codebook), pop="blocks", hidden=False).pop
+        return self.readout(pop[:, 1:, -1])
+
     # --------------------------------------------------------------- imagination
     @torch.no_grad()
     def observe(self, state: "WorldModelState | None", obs_tokens, action_tokens, codebook=None) -> "WorldModelState":
@@ -421,9 +438,7 @@ class WorldModel(nn.Module):
         out = self.backbone(x, retention, start=start, pop="last", hidden=False)
         pop = out.pop[:, 0]  # (B, K_obs, d)
         next_tokens = sample_tokens(self.obs_heads(pop), temperature)
-        latent = pop[:, -1]
-        reward = self.regression.predict(self.reward_head(latent))
-        done_prob = self.termination_head(latent).float().softmax(-1)[:, 1]
+        reward, done_prob = self.readout(pop[:, -1])
         jsd = ensemble_jsd(self.ensemble.shared(pop))
         return WorldModelStep(WorldModelState(out.states, start + x.shape[1]), next_tokens, reward, done_prob, jsd)
 
