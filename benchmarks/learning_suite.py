@@ -159,10 +159,17 @@ def main() -> None:
     p.add_argument("--root", default="runs/suite", help="where the runs live (default runs/suite)")
     p.add_argument("--png", default="benchmarks/results/learning_suite.png", help="the curves figure")
     p.add_argument("--jobs", type=int, default=1, help="runs trained at the same time (default 1)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads per run (OMP_NUM_THREADS)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per run (OMP_NUM_THREADS; default: torch's own for one job, the CPUs "
+                        "shared out among the runs for --jobs > 1, at least 1)")
     p.add_argument("--collect", action="store_true", help="train nothing: gather the runs under --root")
     p.add_argument("--force", action="store_true", help="retrain runs that have a result (moved aside first)")
     args = p.parse_args(argv)
+    if args.threads is None and args.jobs > 1:
+        # runs that share the cores each at torch's default (all of them) oversubscribe them: on a
+        # 2-vCPU machine a second busy process made 2-thread tiny fits 7x slower than 1-thread ones
+        args.threads = max(1, (os.cpu_count() or 1) // args.jobs)
+        print(f"{args.jobs} runs at a time: {args.threads} torch thread(s) each (--threads sets it)", flush=True)
     root = Path(args.root)
     tasks = [TASKS[t] for t in args.tasks]
     if not args.collect:
