@@ -174,16 +174,17 @@ _GAMES: dict[tuple[str, bool], tuple] = {}
 
 def _game(env_id: str, light_from_state: bool) -> tuple:
     """``(craftax env, its default params, jitted reset, jitted step)`` for one layout, built
-    once per process and shared by every :class:`CraftaxEnv` of that layout. The game is
-    functional (its state lives in the pytree each call returns), so sharing is safe; it
-    spares each new environment (every evaluation builds ``num_envs`` of them) the JAX
-    tracing and lowering of both functions, several seconds a pair even when the
-    persistent compilation cache holds the compiled programs."""
+    once per process (after :func:`_check_layout`) and shared by every :class:`CraftaxEnv` of
+    that layout. The game is functional (its state lives in the pytree each call returns),
+    so sharing is safe; it spares each new environment (every evaluation builds
+    ``num_envs`` of them) the JAX tracing and lowering of both functions, several seconds a
+    pair even when the persistent compilation cache holds the compiled programs."""
     key = (env_id, light_from_state)
     if key not in _GAMES:
-        jax, jnp, constants, _, make_from_name = _import_craftax()
+        jax, jnp, constants, get_map_obs_shape, make_from_name = _import_craftax()
         env = make_from_name(env_id, auto_reset=False)
         params = env.default_params
+        _check_layout(constants, get_map_obs_shape, env, params)
         _GAMES[key] = (env, params, *_jitted(jax, jnp, constants, env, params, light_from_state))
     return _GAMES[key]
 
@@ -258,13 +259,12 @@ class CraftaxEnv(gym.Env):
     ) -> None:
         if env_id not in CRAFTAX_ENV_IDS:
             raise ValueError(f"unsupported Craftax env id {env_id!r}; supported: {', '.join(CRAFTAX_ENV_IDS)}")
-        jax, _, constants, get_map_obs_shape, _ = _import_craftax()
+        jax, _, constants, _, _ = _import_craftax()
         self.env_id = env_id
         self.light_from_state = bool(light_from_state)
         self.cache_dir = _enable_compilation_cache(jax, cache_dir)
         self._jax = jax
         self._env, self._params, self._reset_fn, self._step_fn = _game(env_id, self.light_from_state)
-        _check_layout(constants, get_map_obs_shape, self._env, self._params)
         self._achievement_names = tuple(a.name.lower() for a in constants.Achievement)
 
         self.observation_space = spaces.Dict(
