@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -48,3 +50,65 @@ def test_reward_probe_reads_a_runs_checkpoint_and_replay(fit_tiny, tiny_config, 
     assert result["terminal"]["count"] == result["terminal_steps"]
     assert 0.0 <= result["terminal"]["p_terminal_min"] <= result["terminal"]["p_terminal_max"] <= 1.0
     assert result["other"]["count"] == 0 and result["other"]["reward_pred_mean"] is None
+
+
+def _script(name: str):
+    """A benchmark script imported as a module (its helpers, not its ``main``)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_dynamics_probe_reads_the_stored_response_to_each_action():
+    """The stored one-step response: a least-squares slope per continuous dimension (here
+    the features move 0.5 and -2 per unit of action 0, 0 per unit of action 1), or the mean
+    change after each discrete action minus the mean of those means (an action never taken:
+    a NaN row, left out of the comparison)."""
+    import numpy as np
+
+    probe = _script("dynamics_probe")
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-1, 1, (64, 6, 2))
+    step = np.stack([0.5 * a[..., 0], -2.0 * a[..., 0]], -1) + 0.3  # drift 0.3 a step whatever the action
+    obs = np.concatenate([np.zeros((64, 1, 2)), np.cumsum(step[:, :-1], 1)], 1)
+    slope = probe.real_response(obs, a, continuous=True, n_actions=2)
+    np.testing.assert_allclose(slope, [[0.5, -2.0], [0.0, 0.0]], atol=1e-9)
+
+    acts = rng.integers(0, 2, (64, 6))  # 0 or 1 of 3 actions: action 2 is never taken
+    step = np.where(acts[..., None] == 1, [1.0, 0.0], [-1.0, 0.0]) + 5.0
+    obs = np.concatenate([np.zeros((64, 1, 2)), np.cumsum(step[:, :-1], 1)], 1)
+    response = probe.real_response(obs, acts, continuous=False, n_actions=3)
+    np.testing.assert_allclose(response[:2], [[-1.0, 0.0], [1.0, 0.0]], atol=1e-9)
+    assert np.isnan(response[2]).all()
+
+    scale = np.array([1.0, 2.0])
+    predicted = np.concatenate([response[:2], [[9.0, 9.0]]])  # the row of the action never taken is left out
+    assert probe.compare(predicted, response, scale) == pytest.approx((1.0, 1.0))
+    assert probe.compare(-0.5 * predicted, response, scale) == pytest.approx((-1.0, 0.5))
+    assert probe.compare(np.zeros((3, 2)), response, scale) == (0.0, 0.0)
+
+
+def test_dynamics_probe_reads_a_runs_world_model_and_critic(fit_tiny, tiny_config, tmp_path):
+    """benchmarks/dynamics_probe.py on a tiny CartPole run (2 epochs of 40 steps): an open-loop
+    error and a copy baseline per step, a response row per discrete action (centred: they
+    sum to 0), and the critic against stored returns."""
+    import numpy as np
+
+    fit_tiny("--trainer.callbacks", "[]", "--trainer.logger", "false")
+    result = _last_json([str(ROOT / "benchmarks" / "dynamics_probe.py"), "--config", tiny_config,
+                         "--checkpoint", str(tmp_path / "run" / "checkpoints" / "last.ckpt"),
+                         "--segments", "8", "--horizon", "3", "--mc-steps", "5"])
+    assert result["context"] == 2 and result["horizon"] == 3 and result["features"] == 4
+    assert 1 <= result["segments"] <= 8
+    loop = result["open_loop"]
+    assert len(loop["mae"]) == len(loop["copy_mae"]) == 3 and min(loop["mae"] + loop["copy_mae"]) >= 0
+    response = result["action_response"]
+    assert response["kind"] == "discrete" and np.array(response["predicted"]).shape == (2, 4)
+    np.testing.assert_allclose(np.array(response["predicted"]).sum(0), 0.0, atol=1e-4)
+    assert -1.0 <= response["response_cosine"] <= 1.0 and response["response_gain"] >= 0
+    critic = result["critic"]
+    assert 1 <= critic["count"] <= 8 and critic["mc_steps"] == 5 and critic["return_mean"] > 0
+    assert critic["corr"] is None or -1.0 <= critic["corr"] <= 1.0
