@@ -9,10 +9,13 @@ Loads the checkpoint with its replay (``simulus.visualize.load_run``) and draws
 newer half of the replay: the current policy's states). Three checks, for a run that
 observes a continuous vector (its decoded features are compared):
 
-- **open loop**: the world model, primed with the segment's first ``context`` steps, rolls
-  out ``horizon`` steps under the stored actions; mean absolute error of the decoded
-  features per step, beside the error of holding the last real observation (``copy``).
-  A model worse than ``copy`` does not track the dynamics.
+- **open loop**: the world model, primed with ``p`` real steps, rolls out ``horizon`` steps
+  under the stored actions; mean absolute error of the decoded features per step, beside
+  the error of holding the last real observation (``copy``). A model worse than ``copy``
+  does not track the dynamics. Every prime of ``--primes`` (default: the run's context and
+  its training segment length) predicts the same real steps, so more real context should
+  only help: an error that grows with the prime means the model extrapolates badly past
+  the segment length it trains on (imagination feeds ``context + horizon`` blocks).
 - **action response**: the same rollouts under forced actions. Continuous: dimension ``d``
   at -1 and at +1 (the others 0); the response is half the difference of the predicted
   first step, per feature, against the slope of a least-squares fit of the stored
@@ -26,7 +29,8 @@ observes a continuous vector (its decoded features are compared):
   rewards at the run's gamma (truncated: read the correlation more than the levels).
 
 Prints readable lines, then as the LAST line one JSON object: ``segments``, ``context``,
-``horizon``, ``features``, ``open_loop`` {``mae``, ``copy_mae``} (one value per step),
+``horizon``, ``features``, ``open_loop`` {``primes``, ``mae`` (a list per prime), ``copy_mae``}
+(one value per step),
 ``action_response`` {``kind``, ``predicted``, ``real`` (rows: dimensions or actions;
 columns: features), ``response_cosine``, ``response_gain``}, ``critic`` {``count``,
 ``mc_steps``, ``value_mean``, ``value_std``, ``return_mean``, ``return_std``, ``corr``}.
@@ -124,6 +128,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--checkpoint", required=True, help="<run>/checkpoints/<file>.ckpt; the replay is read from <run>/replay")
     p.add_argument("--segments", type=int, default=128, help="stored segments probed (default 128)")
     p.add_argument("--horizon", type=int, default=10, help="open-loop steps after the context (default 10)")
+    p.add_argument("--primes", type=int, nargs="+", default=None,
+                   help="real steps that prime the open loop (default: the run's context and its segment length)")
     p.add_argument("--mc-steps", type=int, default=100, help="stored rewards in the critic's return (default 100)")
     p.add_argument("--seed", type=int, default=0)
     args, overrides = p.parse_known_args(argv)  # the rest: the run's config overrides, e.g. --model.x 1
@@ -141,17 +147,28 @@ def main(argv: list[str] | None = None) -> dict:
     context, horizon = world.world_model.cfg.context, args.horizon
     out: dict = {"context": context, "horizon": horizon}
 
-    # open loop, under the stored actions and under forced ones
-    starts = starts_inside_episodes(buffer, args.segments, 0, context + horizon - 1, rng)
-    seg = buffer.segments(starts, context + horizon)
+    # open loop under the stored actions, primed with each of the primes (the same real steps
+    # predicted by each), then the forced actions from the run's own context
+    primes = sorted(set(args.primes or [context, world.world_model.cfg.segment_blocks]))
+    if primes[0] < 1:
+        raise SystemExit(f"dynamics_probe: --primes must be >= 1 real steps, got {primes}")
+    longest = primes[-1]
+    starts = starts_inside_episodes(buffer, args.segments, 0, longest + horizon - 1, rng)
+    seg = buffer.segments(starts, longest + horizon)
     real = seg["obs"]["vector"].float()
     tokens = world.encode(seg["obs"])
     action_tokens = world.action_tokens(seg["actions"])
     out["segments"], out["features"] = len(starts), real.shape[-1]
-    predicted = rollout_features(world, tokens, action_tokens, context, horizon)
-    target = real[:, context:]
-    out["open_loop"] = {"mae": (predicted - target).abs().mean((0, 2)).tolist(),
-                        "copy_mae": (real[:, context - 1: context] - target).abs().mean((0, 2)).tolist()}
+    target = real[:, longest:]
+    maes = []
+    for prime in primes:
+        late = lambda x: x[:, longest - prime:]
+        predicted = rollout_features(world, {k: late(v) for k, v in tokens.items()}, late(action_tokens), prime, horizon)
+        maes.append((predicted - target).abs().mean((0, 2)).tolist())
+    out["open_loop"] = {"primes": primes, "mae": maes,
+                        "copy_mae": (real[:, longest - 1: longest] - target).abs().mean((0, 2)).tolist()}
+    tokens = {k: v[:, longest - context:] for k, v in tokens.items()}
+    action_tokens = action_tokens[:, longest - context:]
     forced, kind = forced_actions(world.action_tokenizer, len(starts))
     first = torch.stack([rollout_features(world, tokens, action_tokens, context, 1, f)[:, 0].mean(0) for f in forced])
     if kind == "continuous":
@@ -184,9 +201,10 @@ def main(argv: list[str] | None = None) -> dict:
                      "value_std": round(float(value.std()), 4), "return_mean": round(float(returns.mean()), 4),
                      "return_std": round(float(returns.std()), 4), "corr": None if np.isnan(corr) else round(corr, 4)}
 
-    print(f"open loop ({out['segments']} segments, context {context}), MAE per step: "
-          + " ".join(f"{m:.3f}" for m in out["open_loop"]["mae"]))
-    print("  holding the last real observation:            " + " ".join(f"{m:.3f}" for m in out["open_loop"]["copy_mae"]))
+    print(f"open loop ({out['segments']} segments; the world model's context {context}), MAE per imagined step:")
+    for prime, mae in zip(primes, maes):
+        print(f"  primed with {prime:>3} real steps: " + " ".join(f"{m:.3f}" for m in mae))
+    print("  holding the last real step:  " + " ".join(f"{m:.3f}" for m in out["open_loop"]["copy_mae"]))
     print(f"action response ({kind}): cosine {cosine:.3f}, gain {gain:.3f} (1 and 1: the stored dynamics)")
     for i, (pr, re) in enumerate(zip(response, stored)):
         print(f"  {'dimension' if kind == 'continuous' else 'action'} {i}: predicted {np.round(pr, 4)}  stored {np.round(re, 4)}")

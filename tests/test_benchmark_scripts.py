@@ -93,7 +93,7 @@ def test_dynamics_probe_reads_the_stored_response_to_each_action():
 
 def test_dynamics_probe_reads_a_runs_world_model_and_critic(fit_tiny, tiny_config, tmp_path):
     """benchmarks/dynamics_probe.py on a tiny CartPole run (2 epochs of 40 steps): an open-loop
-    error and a copy baseline per step, a response row per discrete action (centred: they
+    error per step for each prime and a copy baseline, a response row per discrete action (centred: they
     sum to 0), and the critic against stored returns."""
     import numpy as np
 
@@ -103,8 +103,9 @@ def test_dynamics_probe_reads_a_runs_world_model_and_critic(fit_tiny, tiny_confi
                          "--segments", "8", "--horizon", "3", "--mc-steps", "5"])
     assert result["context"] == 2 and result["horizon"] == 3 and result["features"] == 4
     assert 1 <= result["segments"] <= 8
-    loop = result["open_loop"]
-    assert len(loop["mae"]) == len(loop["copy_mae"]) == 3 and min(loop["mae"] + loop["copy_mae"]) >= 0
+    loop = result["open_loop"]  # primed with the context (2) and the training segment length (4)
+    assert loop["primes"] == [2, 4] and len(loop["mae"]) == 2 and len(loop["copy_mae"]) == 3
+    assert all(len(m) == 3 and min(m) >= 0 for m in loop["mae"]) and min(loop["copy_mae"]) >= 0
     response = result["action_response"]
     assert response["kind"] == "discrete" and np.array(response["predicted"]).shape == (2, 4)
     np.testing.assert_allclose(np.array(response["predicted"]).sum(0), 0.0, atol=1e-4)
