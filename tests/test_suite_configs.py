@@ -24,7 +24,8 @@ PER_TASK = {
     ("model", "imagination", "horizon"), ("model", "imagination", "reward_intrinsic"),
     ("model", "imagination", "reward_extrinsic"),
     ("model", "schedule", "tokenizer", "start_after"), ("model", "schedule", "world_model", "start_after"),
-    ("model", "schedule", "controller", "start_after"),
+    ("model", "schedule", "controller", "start_after"), ("model", "schedule", "world_model", "batch_size"),
+    ("model", "world_model", "segment_blocks"),
 }
 
 

@@ -16,8 +16,11 @@ model:
   schedule:
     collection_epochs: 125   # 125 x 400 agent steps = 50K agent steps = 100K env steps
     critic_warmup_epochs: 5  # as configs/dmc.yaml
+    world_model: {batch_size: 16}  # as configs/dmc.yaml: 16 segments of 20 blocks, the base's tokens per update
   world_model:
     context: 1               # as configs/dmc.yaml
+    segment_blocks: 20       # as configs/dmc.yaml: imagination feeds context + horizon = 21 blocks; on
+                             # 10-block segments the world model degrades past block 10 (README)
   controller:
     shared_backbone: false   # as configs/dmc.yaml
   imagination:
