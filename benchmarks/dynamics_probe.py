@@ -38,15 +38,13 @@ columns: features), ``response_cosine``, ``response_gain``}, ``critic`` {``count
 
 from __future__ import annotations
 
-import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from _probe import load_probed_run, probe_parser
 from simulus.nn.imagination import burn_in
-from simulus.visualize import load_run
 
 
 def starts_inside_episodes(buffer, n: int, before: int, after: int, rng: np.random.Generator) -> np.ndarray:
@@ -123,22 +121,16 @@ def forced_actions(action_tokenizer, batch: int) -> tuple[list[torch.Tensor], st
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", required=True, help="the run's config (its task file)")
-    p.add_argument("--checkpoint", required=True, help="<run>/checkpoints/<file>.ckpt; the replay is read from <run>/replay")
+    p = probe_parser(__doc__)
     p.add_argument("--segments", type=int, default=128, help="stored segments probed (default 128)")
     p.add_argument("--horizon", type=int, default=10, help="open-loop steps after the context (default 10)")
     p.add_argument("--primes", type=int, nargs="+", default=None,
                    help="real steps that prime the open loop (default: the run's context and its segment length)")
     p.add_argument("--mc-steps", type=int, default=100, help="stored rewards in the critic's return (default 100)")
-    p.add_argument("--seed", type=int, default=0)
     args, overrides = p.parse_known_args(argv)  # the rest: the run's config overrides, e.g. --model.x 1
-    if not Path(args.checkpoint).is_file():
-        raise SystemExit(f"dynamics_probe: no checkpoint at {args.checkpoint}")
-    torch.set_num_threads(1)
+    agent, dm = load_probed_run("dynamics_probe", args, overrides)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    agent, dm = load_run(args.config, args.checkpoint, *overrides)
     buffer = dm.buffer
     world = agent.controller.world
     if "vector" not in world.tokenizer.kinds:

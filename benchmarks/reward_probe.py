@@ -18,14 +18,12 @@ steps, ``count``, ``reward_true_mean``, ``reward_pred_mean`` / ``_min`` / ``_max
 
 from __future__ import annotations
 
-import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from simulus.visualize import load_run
+from _probe import load_probed_run, probe_parser
 
 
 @torch.no_grad()
@@ -68,17 +66,11 @@ def summary(pred: np.ndarray, p_term: np.ndarray, true: np.ndarray) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", required=True, help="the run's config (its task file, or <run>/config.yaml)")
-    p.add_argument("--checkpoint", required=True, help="<run>/checkpoints/<file>.ckpt; the replay is read from <run>/replay")
+    p = probe_parser(__doc__)
     p.add_argument("--segment", type=int, default=10, help="blocks of context, the probed step last (default 10)")
     p.add_argument("--others", type=int, default=200, help="other steps drawn uniformly (default 200)")
-    p.add_argument("--seed", type=int, default=0)
     args, overrides = p.parse_known_args(argv)  # the rest: the run's config overrides, e.g. --model.x 1
-    if not Path(args.checkpoint).is_file():
-        raise SystemExit(f"reward_probe: no checkpoint at {args.checkpoint}")
-    torch.set_num_threads(1)
-    agent, dm = load_run(args.config, args.checkpoint, *overrides)
+    agent, dm = load_probed_run("reward_probe", args, overrides)
     buffer = dm.buffer
     n = len(buffer)
     reward = buffer.data["reward"][:n]

@@ -53,9 +53,12 @@ def test_reward_probe_reads_a_runs_checkpoint_and_replay(fit_tiny, tiny_config, 
 
 
 def _script(name: str):
-    """A benchmark script imported as a module (its helpers, not its ``main``)."""
+    """A benchmark script imported as a module (its helpers, not its ``main``), with
+    benchmarks/ importable as it is when the script runs (its shared ``_probe`` / ``_measure``)."""
     import importlib.util
 
+    if str(ROOT / "benchmarks") not in sys.path:
+        sys.path.append(str(ROOT / "benchmarks"))
     spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
