@@ -45,6 +45,7 @@ import torch
 
 from _probe import load_probed_run, probe_parser
 from simulus.nn.imagination import burn_in
+from simulus.visualize import open_loop_rollout
 
 
 def starts_inside_episodes(buffer, n: int, before: int, after: int, rng: np.random.Generator) -> np.ndarray:
@@ -93,31 +94,19 @@ def compare(predicted: np.ndarray, real: np.ndarray, scale: np.ndarray) -> tuple
     return float(p @ r / (norm_p * norm_r)), float(norm_p / norm_r)
 
 
-@torch.no_grad()
-def rollout_features(world, tokens: dict, action_tokens: torch.Tensor, context: int, horizon: int,
-                     forced: torch.Tensor | None = None) -> torch.Tensor:
-    """Decoded vector features (B, horizon, F) of an open-loop rollout primed with the first
-    ``context`` steps: under the stored action tokens, or ``forced`` tokens (B, n) every step."""
-    world.reset({k: v[:, : context - 1] for k, v in tokens.items()}, action_tokens[:, : context - 1])
-    act = (lambda t, _o: action_tokens[:, context - 1 + t]) if forced is None else (lambda t, _o: forced)
-    steps = list(world.rollout({k: v[:, context - 1] for k, v in tokens.items()}, act, horizon))
-    predicted = {k: torch.stack([s.obs_tokens[k] for s in steps], 1) for k in tokens}
-    return world.decode(predicted)["vector"].float()
-
-
-def forced_actions(action_tokenizer, batch: int) -> tuple[list[torch.Tensor], str]:
-    """The forced action tokens (B, n) of the response check: per continuous dimension -1
-    then +1 (the others 0), or each discrete action; and the action kind."""
-    if action_tokenizer.continuous:
-        dims = action_tokenizer.spec.n
+def forced_actions(spec, batch: int) -> tuple[list[torch.Tensor], str]:
+    """The forced actions of the response check, as the buffer stores actions ((B, n) or
+    (B,)): per continuous dimension -1 then +1 (the others 0), or each discrete action; and
+    the action kind."""
+    if spec.kind == "continuous":
         out = []
-        for d in range(dims):
+        for d in range(spec.n):
             for value in (-1.0, 1.0):
-                a = torch.zeros(batch, dims)
+                a = torch.zeros(batch, spec.n)
                 a[:, d] = value
-                out.append(action_tokenizer.encode(a))
+                out.append(a)
         return out, "continuous"
-    return [action_tokenizer.encode(torch.full((batch,), k)) for k in range(action_tokenizer.spec.n)], "discrete"
+    return [torch.full((batch,), k) for k in range(spec.n)], "discrete"
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -148,21 +137,25 @@ def main(argv: list[str] | None = None) -> dict:
     starts = starts_inside_episodes(buffer, args.segments, 0, longest + horizon - 1, rng)
     seg = buffer.segments(starts, longest + horizon)
     real = seg["obs"]["vector"].float()
-    tokens = world.encode(seg["obs"])
-    action_tokens = world.action_tokens(seg["actions"])
     out["segments"], out["features"] = len(starts), real.shape[-1]
     target = real[:, longest:]
     maes = []
     for prime in primes:
         late = lambda x: x[:, longest - prime:]
-        predicted = rollout_features(world, {k: late(v) for k, v in tokens.items()}, late(action_tokens), prime, horizon)
-        maes.append((predicted - target).abs().mean((0, 2)).tolist())
+        predicted = open_loop_rollout(agent, {k: late(v) for k, v in seg["obs"].items()}, late(seg["actions"]), prime)
+        maes.append((predicted["vector"].float() - target).abs().mean((0, 2)).tolist())
     out["open_loop"] = {"primes": primes, "mae": maes,
                         "copy_mae": (real[:, longest - 1: longest] - target).abs().mean((0, 2)).tolist()}
-    tokens = {k: v[:, longest - context:] for k, v in tokens.items()}
-    action_tokens = action_tokens[:, longest - context:]
-    forced, kind = forced_actions(world.action_tokenizer, len(starts))
-    first = torch.stack([rollout_features(world, tokens, action_tokens, context, 1, f)[:, 0].mean(0) for f in forced])
+    # the first predicted step from the run's own context, the last context step's action forced
+    window = lambda x: x[:, longest - context: longest + 1]
+    obs = {k: window(v) for k, v in seg["obs"].items()}
+    forced, kind = forced_actions(world.action_tokenizer.spec, len(starts))
+    first = []
+    for action in forced:
+        actions = window(seg["actions"]).clone()
+        actions[:, context - 1] = action
+        first.append(open_loop_rollout(agent, obs, actions, context)["vector"][:, 0].float().mean(0))
+    first = torch.stack(first)
     if kind == "continuous":
         response = ((first[1::2] - first[0::2]) / 2).numpy()  # (+1 - -1) / 2 per dimension
     else:
