@@ -25,6 +25,7 @@ PER_TASK = {
     ("model", "imagination", "reward_extrinsic"),
     ("model", "schedule", "tokenizer", "start_after"), ("model", "schedule", "world_model", "start_after"),
     ("model", "schedule", "controller", "start_after"), ("model", "schedule", "world_model", "batch_size"),
+    ("model", "schedule", "world_model", "steps"),
     ("model", "world_model", "segment_blocks"),
 }
 

@@ -16,7 +16,11 @@ model:
   schedule:
     collection_epochs: 125   # 125 x 400 agent steps = 50K agent steps = 100K env steps
     critic_warmup_epochs: 5  # as configs/dmc.yaml
-    world_model: {batch_size: 16}  # as configs/dmc.yaml: 16 segments of 20 blocks, the base's tokens per update
+    world_model:
+      batch_size: 16         # as configs/dmc.yaml: 16 segments of 20 blocks, the base's tokens per update
+      steps: 120             # 0.3 updates an agent step, 3x the base (configs/dmc.yaml: 0.6; configs/atari.yaml:
+                             # 1.0): at the base's 0.1 every seed stayed at the random score until the
+                             # last 20K env steps (README)
   world_model:
     context: 1               # as configs/dmc.yaml
     segment_blocks: 20       # as configs/dmc.yaml: imagination feeds context + horizon = 21 blocks; on
