@@ -61,7 +61,8 @@ def _collect(dm: Any, step: "PlanStep") -> dict:
     return {"collected": collected, "steps": step.env_steps, "env_steps": dm.env_steps, "buffer_size": len(dm.buffer)}
 
 
-def _new_token_version(agent: Any, batch: dict, out: "StepOutput") -> None:
+def _after_tokenizer_step(agent: Any, batch: dict, out: "StepOutput") -> None:
+    agent.tokenizer.after_update(out)  # codebook restarts, if configured
     agent.tokenizer.version += 1  # every cached image token is stale now
 
 
@@ -85,7 +86,7 @@ class Phase:
 
 PHASES: dict[str, Phase] = {
     "collect": Phase("collect", _collect),
-    "tokenizer": Phase("tokenizer", _sample_frames, "tokenizer", after_step=_new_token_version),
+    "tokenizer": Phase("tokenizer", _sample_frames, "tokenizer", after_step=_after_tokenizer_step),
     "world_model": Phase("world_model", _sample_segments, "world_model", image_tokens=True,
                          after_step=_write_priorities),
     "controller": Phase("controller", _sample_burn_in, "controller", image_tokens=True),

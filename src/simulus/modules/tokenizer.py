@@ -23,3 +23,20 @@ class TokenizerModule(PhaseModule):
 
     def compute_loss(self, batch: dict) -> StepOutput:
         return self.net.loss(batch["obs"])
+
+    def after_update(self, out: StepOutput) -> None:
+        """After the optimiser step: the image codebook's entry restarts, when configured
+        (``restart_unused_codes``; the paper has none). Under DDP every rank restarts from
+        its own batch, then rank 0's codebook and usage means are broadcast, so the
+        parameters stay the same on every rank. Logs ``codes_restarted``."""
+        image = self.net.image
+        restart = getattr(image, "restart_unused_codes", None)
+        dead = restart() if callable(restart) else None
+        if dead is None:
+            return
+        dist = torch.distributed
+        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            dead = dead.float()
+            for tensor in (image.codebook.weight.data, image.code_usage, dead):
+                dist.broadcast(tensor, 0)
+        out.logs["codes_restarted"] = dead.sum().float()

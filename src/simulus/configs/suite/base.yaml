@@ -25,10 +25,13 @@ model:
     world_model: {steps: 40, batch_size: 32, start_after: 1}
     controller: {steps: 40, batch_size: 64, start_after: 2}
   tokenizer:
-    # a small VQ-VAE for 64x64 frames: 4 downsamplings -> 4x4 = 16 tokens of 64 codes (the
-    # paper's 8x8 = 64 tokens make a CPU world-model step ~4x dearer); embed_dim = the WM
-    # d_model (the codebook vectors are the WM image-token embeddings)
-    image: {base_channels: 16, channel_mult: [1, 2, 4, 4, 4], embed_dim: 64, codebook_size: 64, perceptual_weight: 0.0}
+    # a small VQ-VAE for 64x64 frames: 4 downsamplings -> 4x4 = 16 tokens (the paper's 8x8 =
+    # 64 tokens make a CPU world-model step ~3x dearer) of the paper's 512 codes; embed_dim =
+    # the WM d_model (the codebook vectors are the WM image-token embeddings). Entries chosen
+    # less than once a batch are restarted (not in the paper): without restarts 15-30 of the
+    # 512 stay alive and a CartPole pole tilted 0..16 degrees gets one and the same tokens.
+    image: {base_channels: 16, channel_mult: [1, 2, 4, 4, 4], embed_dim: 64, codebook_size: 512,
+            perceptual_weight: 0.0, restart_unused_codes: 1.0}
   world_model:
     retnet:
       d_model: 64

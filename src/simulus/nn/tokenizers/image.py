@@ -12,6 +12,10 @@ A 64x64 RGB frame becomes 8x8 = 64 discrete tokens from a 512-entry codebook:
   512->256->128->64; GroupNorm, SiLU, conv3x3 64->3.
 * Loss: MSE(x, x_hat) + codebook + commitment_weight * commitment
   + perceptual_weight * LPIPS(x, x_hat), everything on images scaled to [-1, 1].
+* Optional (not in the paper; off by default): codebook-entry restarts
+  (``restart_unused_codes``, :meth:`ImageTokenizer.restart_unused_codes`). A plain
+  VQ-VAE lets most entries die: the suite's CartPole frames use 15-30 of 512 entries,
+  and a pole tilted by 0..16 degrees then gets one and the same 16 tokens.
 
 The codebook (:attr:`ImageTokenizer.embedding_table`) is the image-token embedding
 of the world model, and :meth:`ImageTokenizer.latents` gives the controller its
@@ -83,6 +87,14 @@ class ImageTokenizerConfig:
     transposed convolution (identical function, fewer FLOPs)."""
     channels_last: bool = True
     """Keep weights and activations in channels-last layout."""
+    restart_unused_codes: float = 0.0
+    """Codebook-entry restarts, not in the paper (0, the default, disables them: the
+    paper's VQ-VAE). After each update, an entry chosen fewer than this many times per
+    update on average (a running mean, decay ``usage_decay``) is moved onto one of that
+    update's encoder outputs, drawn at random, and its running mean starts again at the
+    uniform share. 1.0 restarts an entry used less than once per batch."""
+    usage_decay: float = 0.99
+    """Decay of the per-entry running mean of assignments that ``restart_unused_codes`` reads."""
 
     def __post_init__(self) -> None:
         self.channel_mult = tuple(int(m) for m in self.channel_mult)
@@ -98,6 +110,10 @@ class ImageTokenizerConfig:
             raise ValueError("codebook_size and embed_dim must be positive")
         if self.perceptual_weight < 0 or self.commitment_weight < 0:
             raise ValueError("loss weights must be non-negative")
+        if not self.restart_unused_codes >= 0:
+            raise ValueError(f"restart_unused_codes must be >= 0 (0 disables restarts), got {self.restart_unused_codes}")
+        if not 0.0 < self.usage_decay < 1.0:
+            raise ValueError(f"usage_decay must lie in (0, 1), got {self.usage_decay}")
         if self.perceptual_weight > 0 and self.in_channels != 3:
             raise ValueError("the perceptual (LPIPS) loss needs RGB frames; set perceptual_weight: 0")
 
@@ -283,6 +299,10 @@ class ImageTokenizer(ModalityTokenizer):
         if cfg.channels_last:
             _to_channels_last(self.encoder)
             _to_channels_last(self.decoder)
+        if cfg.restart_unused_codes > 0:
+            # running mean of assignments per update; < 0: no update seen yet
+            self.register_buffer("code_usage", torch.full((cfg.codebook_size,), -1.0))
+        self._restart_pool: tuple[torch.Tensor, torch.Tensor] | None = None
 
         self.perceptual: LPIPS | None = None
         if cfg.perceptual_weight > 0:
@@ -420,6 +440,9 @@ class ImageTokenizer(ModalityTokenizer):
             perceptual_loss = recon_loss.new_zeros(())
         with torch.no_grad():
             counts = torch.bincount(out.tokens.flatten(), minlength=cfg.codebook_size).float()
+            if cfg.restart_unused_codes > 0 and self.training:
+                # what restart_unused_codes needs after the optimiser step
+                self._restart_pool = (counts, z.detach().permute(0, 2, 3, 1).reshape(-1, z.shape[1]))
             probs = counts / counts.sum()
             entropy = -(probs * torch.log(probs.clamp_min(1e-12))).sum()
             logs = {
@@ -431,6 +454,28 @@ class ImageTokenizer(ModalityTokenizer):
                 "codebook_perplexity": entropy.exp(),
             }
         return StepOutput(loss=loss, logs=logs)
+
+    @torch.no_grad()
+    def restart_unused_codes(self) -> torch.Tensor | None:
+        """After an optimiser step on :meth:`loss`: update each entry's running mean of
+        assignments with that batch's counts, and move every entry whose mean is below
+        ``config.restart_unused_codes`` onto one of the batch's encoder outputs (drawn
+        uniformly, with replacement). Returns the restarted entries as a bool mask
+        ``(codebook_size,)``, or None when restarts are off or no training loss ran since
+        the last call. Reads no value back to the host (no device sync)."""
+        pool, self._restart_pool = self._restart_pool, None
+        cfg = self.config
+        if cfg.restart_unused_codes <= 0 or pool is None:
+            return None
+        counts, candidates = pool
+        usage, weight = self.code_usage, self.codebook.weight
+        share = counts.sum() / cfg.codebook_size
+        usage.copy_(torch.where(usage < 0, share, usage).mul_(cfg.usage_decay).add_(counts, alpha=1 - cfg.usage_decay))
+        dead = usage < cfg.restart_unused_codes
+        pick = candidates[torch.randint(candidates.shape[0], (cfg.codebook_size,), device=candidates.device)]
+        weight.copy_(torch.where(dead[:, None], pick.to(weight.dtype), weight))
+        usage.copy_(torch.where(dead, share, usage))
+        return dead
 
 
 # ---------------------------------------------------------------------- state-dict hooks
