@@ -4,6 +4,7 @@ subprocess so the pytest process stays clean."""
 import json
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -87,3 +88,59 @@ def test_a_copied_run_resumes_from_its_own_shards(two_ranks, tmp_path):
     finally:
         hidden.rename(original)
     assert all(p["env_steps"] == 160 for p in after) and [p["buffer"] for p in after] == [80, 80]
+
+
+CODEBOOK_RESTARTS_ON_TWO_RANKS = r'''
+import json, sys, torch, torch.distributed as dist, torch.multiprocessing as mp
+from simulus.modules.optim import OptimConfig
+from simulus.modules.tokenizer import TokenizerModule
+from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig
+
+def work(rank, folder):
+    dist.init_process_group("gloo", init_method=f"file://{folder}/rendezvous", rank=rank, world_size=2)
+    torch.manual_seed(0)
+    image = ImageTokenizer(ImageTokenizerConfig(base_channels=16, channel_mult=(1, 2, 4, 4, 4), embed_dim=16,
+                                                codebook_size=64, perceptual_weight=0.0,
+                                                restart_unused_codes=1.0, usage_decay=0.5))
+    alone = ImageTokenizer(image.config)
+    alone.load_state_dict(image.state_dict())
+
+    class Net(torch.nn.Module):  # what TokenizerModule reads of a MultiModalTokenizer
+        def __init__(self):
+            super().__init__()
+            self.image = image
+
+    module = TokenizerModule(Net(), OptimConfig())
+    torch.manual_seed(100 + rank)  # each rank its own frames and its own draws
+    x = torch.randint(0, 256, (4, 64, 64, 3), dtype=torch.uint8)
+    out = image.loss(x)
+    module.after_update(out)
+    alone.loss(x)
+    alone.restart_unused_codes()  # what this rank alone would have restarted
+    shared = [torch.zeros_like(image.codebook.weight) for _ in range(2)]
+    own = [torch.zeros_like(alone.codebook.weight) for _ in range(2)]
+    dist.all_gather(shared, image.codebook.weight.detach().contiguous())
+    dist.all_gather(own, alone.codebook.weight.detach().contiguous())
+    if rank == 0:
+        print(json.dumps({"shared_equal": bool(torch.equal(shared[0], shared[1])),
+                          "alone_equal": bool(torch.equal(own[0], own[1])),
+                          "restarted": float(out.logs["codes_restarted"])}))
+    dist.destroy_process_group()
+
+if __name__ == "__main__":
+    mp.spawn(work, args=(sys.argv[1],), nprocs=2)
+'''
+
+
+def test_codebook_restarts_keep_the_codebook_equal_on_every_rank(tmp_path):
+    """Each rank restarts unused entries from its own batch; rank 0's codebook is then
+    broadcast (TokenizerModule.after_update), so the ranks' parameters stay the same."""
+    script = tmp_path / "restarts.py"
+    script.write_text(CODEBOOK_RESTARTS_ON_TWO_RANKS)
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path)], env=quiet_env(),
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["restarted"] > 0
+    assert not result["alone_equal"]  # without the broadcast the ranks would part
+    assert result["shared_equal"]

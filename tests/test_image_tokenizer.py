@@ -397,3 +397,80 @@ def test_simulus_fit_without_weights_says_one_paragraph_and_exits_2(no_weights_a
     assert info.value.code == 2
     assert "\nsimulus: The perceptual (LPIPS) loss needs pretrained weights" in "\n" + err and "Traceback" not in err
     assert "simulus fetch-weights" in err and "perceptual_weight 0" in err
+
+
+# ---------------------------------------------------------------------- codebook restarts (not in SPEC 2)
+def _small(**overrides) -> ImageTokenizer:
+    """A 4x4-token tokenizer as the learning suite's (16 tokens a frame)."""
+    cfg = dict(base_channels=16, channel_mult=(1, 2, 4, 4, 4), embed_dim=16, codebook_size=64)
+    return _tokenizer(**{**cfg, **overrides})
+
+
+def test_codebook_restarts_are_off_by_default_as_in_the_paper():
+    model = _small()
+    assert model.config.restart_unused_codes == 0.0
+    assert not hasattr(model, "code_usage") and "code_usage" not in model.state_dict()
+    before = model.codebook.weight.detach().clone()
+    model.loss(_smooth_frames(2))
+    assert model.restart_unused_codes() is None
+    assert torch.equal(model.codebook.weight, before)
+
+
+def test_restart_moves_unused_entries_onto_the_batch_encoder_outputs():
+    model = _small(restart_unused_codes=1.0, usage_decay=0.5)
+    x = _smooth_frames(4)  # 4 frames x 16 tokens = 64 assignments, a uniform share of 1 per entry
+    out = model(x)
+    candidates = out.z.detach().permute(0, 2, 3, 1).reshape(-1, model.config.embed_dim)
+    counts = torch.bincount(out.tokens.flatten(), minlength=64).float()
+    before = model.codebook.weight.detach().clone()
+    model.loss(x)
+    dead = model.restart_unused_codes()
+    assert dead is not None and dead.dtype == torch.bool and dead.shape == (64,)
+    # running mean after one update: 0.5 * 1 (the uniform start) + 0.5 * count; below 1 <=> unused
+    assert torch.equal(dead, counts == 0) and 0 < int(dead.sum()) < 64
+    after = model.codebook.weight.detach()
+    assert torch.equal(after[~dead], before[~dead])
+    assert torch.cdist(after[dead], candidates, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values.max() < 1e-5  # each is one of the outputs
+    assert torch.allclose(model.code_usage[dead], torch.ones(int(dead.sum())))  # starts again at the share
+    assert model.restart_unused_codes() is None  # one restart per training loss
+    model.eval()
+    model.loss(x)
+    assert model.restart_unused_codes() is None  # evaluation losses restart nothing
+    state = model.state_dict()
+    assert torch.equal(state["code_usage"], model.code_usage)
+    fresh = _small(restart_unused_codes=1.0, usage_decay=0.5)
+    fresh.load_state_dict(state)
+    assert torch.equal(fresh.code_usage, model.code_usage)
+
+
+def _square_frames(batch: int, seed: int = 1) -> torch.Tensor:
+    """White frames with one small coloured square each: mostly the same patch, as a
+    rendered CartPole frame is, where a plain VQ-VAE's codebook collapses."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.full((batch, 64, 64, 3), 255, dtype=torch.uint8)
+    for i in range(batch):
+        r, c = torch.randint(0, 56, (2,), generator=g).tolist()
+        x[i, r:r + 8, c:c + 8] = torch.randint(0, 200, (3,), generator=g).to(torch.uint8)
+    return x
+
+
+def test_restarts_keep_more_of_the_codebook_in_use():
+    def perplexity_after_training(restart: float) -> float:
+        model = _small(restart_unused_codes=restart, usage_decay=0.8)  # a short memory for a short test
+        opt = torch.optim.AdamW(model.trainable_parameters(), lr=3e-4, weight_decay=0.01)
+        x = _square_frames(16)
+        for _ in range(60):
+            opt.zero_grad(set_to_none=True)
+            model.loss(x).loss.backward()
+            opt.step()
+            model.restart_unused_codes()
+        return float(model.loss(x).logs["codebook_perplexity"])
+
+    plain, restarted = perplexity_after_training(0.0), perplexity_after_training(1.0)
+    assert plain < 10 and restarted > 4 * plain, (plain, restarted)  # measured: 5.1 and 43.1 of 64
+
+
+@pytest.mark.parametrize("bad", [dict(restart_unused_codes=-1.0), dict(usage_decay=1.0), dict(usage_decay=0.0)])
+def test_restart_settings_are_checked(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        ImageTokenizerConfig(perceptual_weight=0.0, **bad)
