@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -116,3 +117,31 @@ def test_dynamics_probe_reads_a_runs_world_model_and_critic(fit_tiny, tiny_confi
     critic = result["critic"]
     assert 1 <= critic["count"] <= 8 and critic["mc_steps"] == 5 and critic["return_mean"] > 0
     assert critic["corr"] is None or -1.0 <= critic["corr"] <= 1.0
+
+
+def test_pole_token_sweep_renders_the_angles_and_reads_a_pixel_runs_tokens(tmp_path):
+    """benchmarks/pole_token_sweep.py: the rendered sweep moves the pole (and only by a few
+    pixels a degree), and on a 1-epoch pixel run it reports one token set per angle."""
+    pytest.importorskip("pygame")
+    pytest.importorskip("cv2")
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    frames = _script("pole_token_sweep").render_sweep(64, 0.0, [0.0, 6.0, 12.0])
+    assert frames.shape == (3, 64, 64, 3) and frames.dtype == torch.uint8
+    moved = [int(((frames[i].int() - frames[i + 1].int()).abs().sum(-1) > 25).sum()) for i in range(2)]
+    assert all(0 < m < 200 for m in moved), moved
+    run = tmp_path / "px"
+    subprocess.run([sys.executable, "-m", "simulus.cli", "fit", "--config",
+                    str(ROOT / "configs" / "suite" / "cartpole_pixels.yaml"), "--trainer.default_root_dir", str(run),
+                    "--trainer.max_epochs", "1", "--model.schedule.collection_epochs", "1",
+                    "--model.schedule.env_steps_per_epoch", "40",
+                    "--model.schedule.tokenizer", "{steps: 2, batch_size: 8, start_after: 0}",
+                    "--model.schedule.world_model", "{steps: 1, batch_size: 4, start_after: 1}",
+                    "--model.schedule.controller", "{steps: 1, batch_size: 4, start_after: 2}",
+                    "--trainer.callbacks", "[]", "--trainer.logger", "false", "--trainer.enable_progress_bar", "false"],
+                   check=True, capture_output=True, timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    result = _last_json([str(ROOT / "benchmarks" / "pole_token_sweep.py"), "--config", str(run / "config.yaml"),
+                         "--checkpoint", str(run / "checkpoints" / "last.ckpt"), "--degrees", "0", "8", "16",
+                         "--cart-x", "0"])
+    sweep = result["sweeps"]["0.0"]
+    assert len(sweep["tokens"]) == 3 and all(len(t) == 16 for t in sweep["tokens"])  # 4x4 tokens a frame
+    assert 1 <= sweep["distinct"] <= 3 and len(sweep["changes"]) == 2

@@ -19,10 +19,30 @@ def build_agent(config: str, *overrides: str):
     and the networks built (random weights), for inspection and benchmarks."""
     from .cli import SimulusCLI
 
-    cli = SimulusCLI(args=["--config", config, "--trainer.logger", "false", *overrides], run=False)
+    cli = SimulusCLI(args=["--config", _without_fit_arguments(config), "--trainer.logger", "false", *overrides],
+                     run=False)
     agent, dm = cli.model, cli.datamodule  # the networks are built for the DataModule's env specs
     dm.setup()
     return cli, agent, dm
+
+
+def _without_fit_arguments(config: str) -> str:
+    """A run's saved ``config.yaml`` also holds ``fit``'s own arguments (``ckpt_path``,
+    ``weights_only``), which a parser without a subcommand refuses: such a file is passed on
+    as YAML text without them (jsonargparse reads ``--config`` as a path or as the text
+    itself). Other configs pass as given."""
+    import yaml
+
+    path = Path(config)
+    if not path.is_file():
+        return config
+    data = yaml.safe_load(path.read_text())
+    fit_only = ("ckpt_path", "weights_only")
+    if not isinstance(data, dict) or not any(k in data for k in fit_only):
+        return config
+    for key in fit_only:
+        data.pop(key, None)
+    return yaml.safe_dump(data, sort_keys=False)
 
 
 def load_run(config: str, checkpoint: str, *overrides: str):

@@ -1,0 +1,69 @@
+"""Do a pixel run's image tokens see CartPole's pole angle?
+
+    python benchmarks/pole_token_sweep.py --config configs/suite/cartpole_pixels.yaml \\
+        --checkpoint runs/suite/cartpole_pixels/seed_0/checkpoints/last.ckpt
+
+CartPole ends when the pole passes 12 degrees: a pixel or two at the tip in a 64x64
+frame. A world model can only predict that end, and a critic only fear it, if the
+tokenizer gives a tilted pole other tokens than an upright one. This probe renders
+CartPole-v1 with the cart at rest at each ``--cart-x`` and the pole at each angle of
+``--degrees`` (default 0, 1, ..., 16), resized as the run's env resizes its frames,
+encodes the frames with the checkpoint's image tokenizer, and counts, per cart
+position, the distinct token sets over the sweep and the tokens that change from
+one angle to the next (a tokenizer blind to the angle reads 1 and zeros).
+
+Prints readable lines, then as the LAST line one JSON object: ``degrees``, ``tokens``
+(per frame), and per cart position ``distinct`` and ``changes`` (per step of the sweep),
+plus ``changes_10_13`` (tokens changed between 10 and 13 degrees, around the end).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+from _probe import load_probed_run, probe_parser
+
+
+def render_sweep(size: int, cart_x: float, degrees: list[float]) -> torch.Tensor:
+    """Frames (len(degrees), size, size, 3) uint8 of CartPole-v1 at rest at ``cart_x``."""
+    from simulus.envs.pixels import make_pixel_env
+
+    env = make_pixel_env("CartPole-v1", {"size": size})
+    env.reset(seed=0)
+    frames = []
+    for deg in degrees:
+        env.unwrapped.state = np.array([cart_x, 0.0, np.deg2rad(deg), 0.0])
+        frames.append(env.observation(env.unwrapped.render()))
+    env.close()
+    return torch.from_numpy(np.stack(frames))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = probe_parser(__doc__)
+    p.add_argument("--degrees", type=float, nargs="+", default=[float(d) for d in range(17)])
+    p.add_argument("--cart-x", type=float, nargs="+", default=[0.0, 1.0])
+    args, overrides = p.parse_known_args(argv)
+    agent, dm = load_probed_run("pole_token_sweep", args, overrides)
+    image = agent.tokenizer.net.image
+    if image is None or dm.env_cfg.id != "CartPole-v1" or not dm.env_cfg.pixels:
+        raise SystemExit("pole_token_sweep: the run must observe CartPole-v1's frames (data.env.pixels)")
+    size = image.config.image_size
+    out: dict = {"degrees": args.degrees, "sweeps": {}}
+    for x in args.cart_x:
+        with torch.no_grad():
+            tokens = image.encode(render_sweep(size, x, args.degrees))
+        changes = (tokens[1:] != tokens[:-1]).sum(1).tolist()
+        between = [i for i, d in enumerate(args.degrees[:-1]) if 10 <= d < 13]
+        sweep = {"distinct": len({tuple(t) for t in tokens.tolist()}), "changes": changes,
+                 "changes_10_13": int(sum(changes[i] for i in between)), "tokens": tokens.tolist()}
+        out["sweeps"][str(x)] = sweep
+        print(f"cart at x={x:+.2f}: {sweep['distinct']} distinct token sets over {len(args.degrees)} angles; "
+              f"tokens changed per step {changes} ({sweep['changes_10_13']} between 10 and 13 degrees)")
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
