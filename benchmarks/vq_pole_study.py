@@ -1,0 +1,104 @@
+"""Does a VQ-VAE, trained alone on CartPole frames, give the pole's angle its own tokens?
+
+    python benchmarks/vq_pole_study.py                                    # the suite base's VQ-VAE
+    python benchmarks/vq_pole_study.py --codebook-size 64 --restart 0     # the earlier base
+    python benchmarks/vq_pole_study.py --channel-mult 1 2 4 4 --restart 0 # 8x8 tokens
+
+Collects ``--frames`` random-policy CartPole-v1 frames through the project's pixel wrapper
+(64x64 RGB), trains an image tokenizer of the learning suite's shape on them for
+``--updates`` AdamW steps of ``--batch`` frames (restarting unused codebook entries after
+each step when ``--restart`` > 0, as the tokenizer phase does), then renders the pole at
+0..16 degrees with the cart at rest at each ``--cart-x`` (``pole_token_sweep.render_sweep``)
+and reports, per cart position, the distinct token sets over the sweep, the tokens changed
+per degree, and the reconstruction's mean L1 error (summed over RGB) on the pixels the pole
+sweeps (``pole_err``) and on the whole frame (``all_err``).
+
+Prints progress, then as the LAST line one JSON object with the settings, the final
+``recon`` / ``perplexity`` / ``usage`` and ``sweeps``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+from pole_token_sweep import render_sweep
+
+
+def random_frames(n: int, seed: int) -> torch.Tensor:
+    from simulus.envs.pixels import make_pixel_env
+
+    env = make_pixel_env("CartPole-v1", {"size": 64})
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    frames = []
+    while len(frames) < n:
+        frames.append(obs)
+        obs, _, term, trunc, _ = env.step(int(rng.integers(2)))
+        if term or trunc:
+            obs, _ = env.reset()
+    env.close()
+    return torch.from_numpy(np.stack(frames))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--channel-mult", type=int, nargs="+", default=[1, 2, 4, 4, 4])
+    p.add_argument("--codebook-size", type=int, default=512)
+    p.add_argument("--restart", type=float, default=1.0, help="restart_unused_codes (0: none, the paper's VQ-VAE)")
+    p.add_argument("--frames", type=int, default=8000)
+    p.add_argument("--updates", type=int, default=1000)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--cart-x", type=float, nargs="+", default=[0.0, 1.0])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    frames = random_frames(args.frames, args.seed)
+    tok = ImageTokenizer(ImageTokenizerConfig(base_channels=16, channel_mult=args.channel_mult, embed_dim=64,
+                                              codebook_size=args.codebook_size, perceptual_weight=0.0,
+                                              restart_unused_codes=args.restart))
+    opt = torch.optim.AdamW(tok.trainable_parameters(), lr=3e-4, weight_decay=0.01)
+    t0, logs = time.perf_counter(), {}
+    for i in range(args.updates):
+        out = tok.loss(frames[torch.randint(len(frames), (args.batch,))])
+        opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        torch.nn.utils.clip_grad_norm_(tok.trainable_parameters(), 10.0)
+        opt.step()
+        tok.restart_unused_codes()
+        logs = {k: float(v) for k, v in out.logs.items()}
+        if i % 200 == 0 or i == args.updates - 1:
+            print(f"update {i}: recon {logs['recon']:.5f}, perplexity {logs['codebook_perplexity']:.1f}, "
+                  f"usage {logs['codebook_usage']:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    tok.eval()
+    result: dict = {"channel_mult": args.channel_mult, "codebook_size": args.codebook_size, "restart": args.restart,
+                    "updates": args.updates, "recon": logs.get("recon"), "perplexity": logs.get("codebook_perplexity"),
+                    "usage": logs.get("codebook_usage"), "sweeps": {}}
+    degrees = [float(d) for d in range(17)]
+    for x in args.cart_x:
+        shots = render_sweep(64, x, degrees)
+        with torch.no_grad():
+            tokens = tok.encode(shots)
+            recon = tok.decode(tokens)
+        f = shots.float() / 255
+        moved = ((f[1:] - f[:-1]).abs().sum(-1) > 0.1).any(0)
+        err = (recon - f).abs().sum(-1)
+        sweep = {"distinct": len({tuple(t) for t in tokens.tolist()}),
+                 "changes": (tokens[1:] != tokens[:-1]).sum(1).tolist(),
+                 "pole_err": round(float(err[:, moved].mean()), 4), "all_err": round(float(err.mean()), 4)}
+        result["sweeps"][str(x)] = sweep
+        print(f"cart at x={x:+.2f}: {sweep['distinct']} distinct token sets over 17 angles, "
+              f"pole-pixel error {sweep['pole_err']}, frame error {sweep['all_err']}")
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
