@@ -40,6 +40,12 @@ def render_sweep(size: int, cart_x: float, degrees: list[float]) -> torch.Tensor
     return torch.from_numpy(np.stack(frames))
 
 
+def sweep_stats(tokens: torch.Tensor) -> dict:
+    """Tokens (angles, tokens_per_obs) of one sweep -> ``distinct`` token sets and the
+    tokens that ``changes`` from each angle to the next."""
+    return {"distinct": len({tuple(t) for t in tokens.tolist()}), "changes": (tokens[1:] != tokens[:-1]).sum(1).tolist()}
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = probe_parser(__doc__)
     p.add_argument("--degrees", type=float, nargs="+", default=[float(d) for d in range(17)])
@@ -54,10 +60,10 @@ def main(argv: list[str] | None = None) -> dict:
     for x in args.cart_x:
         with torch.no_grad():
             tokens = image.encode(render_sweep(size, x, args.degrees))
-        changes = (tokens[1:] != tokens[:-1]).sum(1).tolist()
+        sweep = sweep_stats(tokens)
+        changes = sweep["changes"]
         between = [i for i, d in enumerate(args.degrees[:-1]) if 10 <= d < 13]
-        sweep = {"distinct": len({tuple(t) for t in tokens.tolist()}), "changes": changes,
-                 "changes_10_13": int(sum(changes[i] for i in between)), "tokens": tokens.tolist()}
+        sweep.update(changes_10_13=int(sum(changes[i] for i in between)), tokens=tokens.tolist())
         out["sweeps"][str(x)] = sweep
         print(f"cart at x={x:+.2f}: {sweep['distinct']} distinct token sets over {len(args.degrees)} angles; "
               f"tokens changed per step {changes} ({sweep['changes_10_13']} between 10 and 13 degrees)")

@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 import torch
-from pole_token_sweep import render_sweep
+from pole_token_sweep import render_sweep, sweep_stats
 
 
 def random_frames(n: int, seed: int) -> torch.Tensor:
@@ -90,8 +90,7 @@ def main(argv: list[str] | None = None) -> dict:
         f = shots.float() / 255
         moved = ((f[1:] - f[:-1]).abs().sum(-1) > 0.1).any(0)
         err = (recon - f).abs().sum(-1)
-        sweep = {"distinct": len({tuple(t) for t in tokens.tolist()}),
-                 "changes": (tokens[1:] != tokens[:-1]).sum(1).tolist(),
+        sweep = {**sweep_stats(tokens),
                  "pole_err": round(float(err[:, moved].mean()), 4), "all_err": round(float(err.mean()), 4)}
         result["sweeps"][str(x)] = sweep
         print(f"cart at x={x:+.2f}: {sweep['distinct']} distinct token sets over 17 angles, "
