@@ -11,10 +11,14 @@ each step when ``--restart`` > 0, as the tokenizer phase does), then renders the
 0..16 degrees with the cart at rest at each ``--cart-x`` (``pole_token_sweep.render_sweep``)
 and reports, per cart position, the distinct token sets over the sweep, the tokens changed
 per degree, and the reconstruction's mean L1 error (summed over RGB) on the pixels the pole
-sweeps (``pole_err``) and on the whole frame (``all_err``).
+sweeps (``pole_err``) and on the whole frame (``all_err``). Then, on ``--pairs`` consecutive
+frames of other random-policy episodes: how often a token changes from one frame to the next
+where its patch's pixels are identical (``static_change``: tokens a world model must predict
+that the picture does not explain) and where they differ (``moving_change``), and the
+distinct tokens each grid position takes over those frames (``codes_per_position``, mean).
 
 Prints progress, then as the LAST line one JSON object with the settings, the final
-``recon`` / ``perplexity`` / ``usage`` and ``sweeps``.
+``recon`` / ``perplexity`` / ``usage``, ``sweeps`` and ``consecutive``.
 """
 
 from __future__ import annotations
@@ -28,20 +32,43 @@ import torch
 from pole_token_sweep import render_sweep, sweep_stats
 
 
-def random_frames(n: int, seed: int) -> torch.Tensor:
+def random_frames(n: int, seed: int, with_starts: bool = False):
+    """``n`` random-policy frames (N, 64, 64, 3) uint8, and with ``with_starts`` a bool (N,)
+    marking each episode's first frame."""
     from simulus.envs.pixels import make_pixel_env
 
     env = make_pixel_env("CartPole-v1", {"size": 64})
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
-    frames = []
+    frames, starts, first = [], [], True
     while len(frames) < n:
         frames.append(obs)
+        starts.append(first)
         obs, _, term, trunc, _ = env.step(int(rng.integers(2)))
-        if term or trunc:
+        first = term or trunc
+        if first:
             obs, _ = env.reset()
     env.close()
-    return torch.from_numpy(np.stack(frames))
+    frames = torch.from_numpy(np.stack(frames))
+    return (frames, torch.tensor(starts)) if with_starts else frames
+
+
+def consecutive_changes(tok, frames: torch.Tensor, starts: torch.Tensor) -> dict:
+    """Token changes between consecutive frames of an episode (``frames`` (N, H, W, 3) uint8,
+    ``starts`` (N,) bool), split by whether the token's patch has identical pixels in both."""
+    with torch.no_grad():
+        tokens = torch.cat([tok.encode(chunk) for chunk in frames.split(256)])  # (N, g * g)
+    grid = int(round(tokens.shape[1] ** 0.5))
+    patch = frames.shape[1] // grid
+    pair = ~starts[1:]  # frame i + 1 follows frame i in the same episode
+    before, after = frames[:-1][pair].int(), frames[1:][pair].int()
+    diff = (before - after).abs().sum(-1).view(-1, grid, patch, grid, patch).amax((2, 4)).reshape(-1, grid * grid)
+    static = diff == 0
+    changed = tokens[:-1][pair] != tokens[1:][pair]
+    share = lambda m: round(float(changed[m].float().mean()), 4) if m.any() else None
+    return {"pairs": int(pair.sum()), "static_patches": round(float(static.float().mean()), 4),
+            "static_change": share(static), "moving_change": share(~static),
+            "codes_per_position": round(float(np.mean([len(set(tokens[:, j].tolist())) for j in range(tokens.shape[1])])), 2)}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -53,6 +80,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--updates", type=int, default=1000)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--cart-x", type=float, nargs="+", default=[0.0, 1.0])
+    p.add_argument("--pairs", type=int, default=1000, help="held-out frames for the consecutive-frame check")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
@@ -95,6 +123,11 @@ def main(argv: list[str] | None = None) -> dict:
         result["sweeps"][str(x)] = sweep
         print(f"cart at x={x:+.2f}: {sweep['distinct']} distinct token sets over 17 angles, "
               f"pole-pixel error {sweep['pole_err']}, frame error {sweep['all_err']}")
+    held_out, starts = random_frames(args.pairs, args.seed + 1, with_starts=True)
+    result["consecutive"] = c = consecutive_changes(tok, held_out, starts)
+    print(f"consecutive frames ({c['pairs']} pairs): a token changes on {c['static_change']} of the patches whose "
+          f"pixels are identical ({c['static_patches']} of all) and on {c['moving_change']} of the others; "
+          f"{c['codes_per_position']} distinct tokens per grid position")
     print(json.dumps(result))
     return result
 

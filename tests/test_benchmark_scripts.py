@@ -119,6 +119,75 @@ def test_dynamics_probe_reads_a_runs_world_model_and_critic(fit_tiny, tiny_confi
     assert critic["corr"] is None or -1.0 <= critic["corr"] <= 1.0
 
 
+def test_termination_probe_compares_imagined_and_stored_terminations(fit_tiny, tiny_config, tmp_path):
+    """benchmarks/termination_probe.py on a tiny CartPole run (2 epochs of 40 steps): per step, the
+    stored termination rate, the teacher-forced and open-loop p(d) on the same steps (equal at the
+    first step: both see only real blocks there), token agreement, and the controller's rollouts."""
+    import numpy as np
+
+    fit_tiny("--trainer.callbacks", "[]", "--trainer.logger", "false")
+    result = _last_json([str(ROOT / "benchmarks" / "termination_probe.py"), "--config", tiny_config,
+                         "--checkpoint", str(tmp_path / "run" / "checkpoints" / "last.ckpt"),
+                         "--segments", "8", "--horizon", "3"])
+    assert result["context"] == 2 and result["horizon"] == 3
+    replay = result["replay"]
+    assert replay["steps"] == 80 and replay["terminal_steps"] >= 1
+    assert replay["rate"] == round(replay["terminal_steps"] / 80, 5) and 0.0 <= replay["survival"] <= 1.0
+    stored = result["stored_actions"]
+    assert stored["segments"] == 8 and stored["count"][0] == 8 and stored["count"] == sorted(stored["count"], reverse=True)
+    assert len(stored["rate"]) == len(stored["p_open"]) == len(stored["p_teacher"]) == 3
+    np.testing.assert_allclose(stored["p_open"][0], stored["p_teacher"][0], atol=1e-4)
+    assert list(stored["token_agreement"]) == ["vector"]
+    assert all(a is None or 0.0 <= a <= 1.0 for a in stored["token_agreement"]["vector"])
+    imagined = result["imagination"]
+    assert imagined["rollouts"] == 8 and len(imagined["p"]) == len(imagined["p_alive"]) == 3
+    assert all(0.0 <= p <= 1.0 for p in imagined["p"]) and 0.0 <= imagined["survival"] <= 1.0
+
+
+def test_termination_probe_survival_counts_terminations_inside_the_horizon():
+    """A start survives unless its episode terminates within the horizon; an episode cut by a
+    time limit, or still open, survives."""
+    import numpy as np
+
+    probe = _script("termination_probe")
+
+    class Buffer:  # episodes [0..3] terminated at 3, [4..5] truncated at 5, [6..9] open
+        data = {"terminated": np.array([0, 0, 0, 1, 0, 0, 0, 0, 0, 0], bool),
+                "episode_start": np.array([0, 0, 0, 0, 4, 4, 6, 6, 6, 6])}
+
+        def __len__(self):
+            return 10
+
+        def _episode_end(self, idx):
+            return np.array([3, 3, 3, 3, 5, 5, 9, 9, 9, 9])[idx]
+
+    buffer = Buffer()
+    assert probe.survival(buffer, np.array([0, 1, 2]), 2) == pytest.approx(2 / 3)  # start 2's steps 2, 3 end it
+    assert probe.survival(buffer, np.array([3, 4, 8]), 2) == pytest.approx(2 / 3)  # 3 ends at once; 4 cut; 8 open
+    np.testing.assert_array_equal(probe.context_starts(buffer, 2, newer=False), [1, 2, 3, 5, 7, 8, 9])
+    np.testing.assert_array_equal(probe.context_starts(buffer, 2, newer=True), [5, 7, 8, 9])
+
+
+def test_vq_pole_study_splits_token_changes_by_whether_the_patch_changed():
+    """consecutive_changes: identical consecutive frames change no token; a pair across an
+    episode boundary is not a pair; a frame that differs in one patch counts that patch as moving
+    (its neighbours' tokens may change too: the encoder sees past a patch)."""
+    from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig
+
+    study = _script("vq_pole_study")
+    torch.manual_seed(0)
+    tok = ImageTokenizer(ImageTokenizerConfig(base_channels=8, channel_mult=[1, 1, 1, 1, 1], embed_dim=8,
+                                              codebook_size=16, perceptual_weight=0.0)).eval()
+    a = torch.randint(0, 256, (64, 64, 3), dtype=torch.uint8)
+    b = a.clone()
+    b[:16, :16] = 255 - b[:16, :16]  # the top-left patch of the 4x4 grid changes
+    same = study.consecutive_changes(tok, torch.stack([a, a, b]), torch.tensor([True, False, True]))
+    assert same["pairs"] == 1 and same["static_patches"] == 1.0  # a -> b crosses an episode boundary
+    assert same["static_change"] == 0.0 and same["moving_change"] is None
+    moved = study.consecutive_changes(tok, torch.stack([a, b]), torch.tensor([True, False]))
+    assert moved["pairs"] == 1 and moved["static_patches"] == 15 / 16 and moved["moving_change"] in (0.0, 1.0)
+
+
 def test_pole_token_sweep_renders_the_angles_and_reads_a_pixel_runs_tokens(tmp_path):
     """benchmarks/pole_token_sweep.py: the rendered sweep moves the pole (and only by a few
     pixels a degree), and on a 1-epoch pixel run it reports one token set per angle."""

@@ -1,0 +1,186 @@
+"""Do a run's imagined episodes end as often as its real ones, and where does the
+difference come from?
+
+    python benchmarks/termination_probe.py --config configs/suite/cartpole_pixels.yaml \\
+        --checkpoint runs/suite/cartpole_pixels/seed_0/checkpoints/last.ckpt
+
+Loads the checkpoint with its replay (``simulus.visualize.load_run``). Any observation
+modality. ``t`` counts rollout steps: step ``t`` feeds ``(o_t, a_t)`` and predicts
+``d_t`` (the termination after ``a_t``) and ``o_(t+1)``, as imagination does (SPEC 7).
+
+- **replay**: the stored termination rate per step (all steps, and the newer half: the
+  recent policies), and the share of starts whose episode survives the ``--horizon``
+  steps that follow (all starts: the ones imagination is drawn from; newer half).
+- **stored actions**: ``--segments`` starts drawn as the controller's are (at least
+  ``context - 1`` earlier steps in their episode; ``--newer``: from the newer half only);
+  the world model primed with the ``context`` real blocks ending at the start rolls out
+  ``horizon`` steps under the stored actions (**open loop**: its own predicted
+  observations after the context), and predicts the same real blocks with every earlier
+  one real (**teacher forced**). Per step: the mean p(d_t) of both beside the stored
+  termination rate on the same steps (steps past an episode's end are left out), and the
+  share of predicted observation tokens equal to the stored ones (open loop; the first
+  step is a one-step prediction from real blocks). A teacher-forced p(d) near the stored
+  rate with an open-loop p(d) that grows with ``t`` means the imagined observations drift
+  into states that end episodes; a teacher-forced p(d) far above it means the
+  termination head itself overpredicts.
+- **imagination**: ``--segments`` controller batches' rollouts exactly as the controller
+  trains on them (its policy, the run's horizon): p(d_t) per step over every rollout and
+  over the rollouts with no sampled termination before ``t``, and the mean chance to
+  survive the horizon, beside the replay's.
+
+Prints readable lines, then as the LAST line one JSON object: ``context``, ``horizon``,
+``replay`` {``steps``, ``terminal_steps``, ``rate``, ``rate_newer``, ``survival``,
+``survival_newer``}, ``stored_actions`` {``segments``, ``count``, ``rate``, ``p_open``,
+``p_teacher``, ``token_agreement`` {modality: per step}} (lists: one value per step),
+``imagination`` {``rollouts``, ``p``, ``p_alive``, ``survival``, ``survival_sampled``}.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from _probe import load_probed_run, probe_parser
+from simulus.schedule import PlanStep
+
+
+def context_starts(buffer, context: int, newer: bool) -> np.ndarray:
+    """Stored steps with at least ``context - 1`` earlier steps in their episode (where an
+    imagination may start; ``newer``: the replay's newer half only)."""
+    idx = np.arange(len(buffer))
+    ok = idx - buffer.data["episode_start"][: len(buffer)] >= context - 1
+    if newer:
+        ok &= idx >= len(buffer) // 2
+    return np.nonzero(ok)[0]
+
+
+def survival(buffer, starts: np.ndarray, horizon: int) -> float:
+    """Share of ``starts`` whose episode does not terminate within the ``horizon`` steps
+    ``s .. s + horizon - 1`` (an open episode, or one cut by a time limit, survives)."""
+    n = len(buffer)
+    end = buffer._episode_end(starts)
+    terminated = np.asarray(buffer.data["terminated"][:n], dtype=bool)
+    ends_inside = (end <= starts + horizon - 1) & terminated[end]
+    return float(1.0 - ends_inside.mean()) if starts.size else float("nan")
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> list[float | None]:
+    """Per column (step) mean of ``x`` (B, T) over the rows where ``mask`` (B, T) holds."""
+    count = mask.sum(0)
+    total = (x * mask).sum(0)
+    return [round(float(t / c), 5) if c > 0 else None for t, c in zip(total, count)]
+
+
+@torch.no_grad()
+def stored_actions(agent, buffer, starts: np.ndarray, context: int, horizon: int, chunk: int = 64) -> dict:
+    """Open loop and teacher forcing of the ``horizon`` steps after each start (see the module doc)."""
+    wm_module = agent.world_model
+    world = wm_module.world
+    rows: dict[str, list] = {"p_open": [], "p_teacher": [], "real": [], "valid": [], "agree": [], "agree_valid": []}
+    for i in range(0, len(starts), chunk):
+        s = starts[i:i + chunk]
+        seg = buffer.segments(s - (context - 1), context + horizon)  # blocks up to o_(H): H + 1 after the context's last
+        obs_tokens, act_tokens, _, terminated, mask, codebook = wm_module.inputs(seg)
+        first = context - 1  # block index of o_0
+        # teacher forced: every block real; d_t at block first + t
+        _, p_teacher = wm_module.net.predict_blocks({k: v[:, :-1] for k, v in obs_tokens.items()}, act_tokens[:, :-1],
+                                                    codebook)
+        # open loop: real blocks up to o_0, then the model's own observations
+        world.reset({k: v[:, :first] for k, v in obs_tokens.items()}, act_tokens[:, :first])
+        steps = list(world.rollout({k: v[:, first] for k, v in obs_tokens.items()},
+                                   lambda t, _obs: act_tokens[:, first + t], horizon))
+        rows["p_open"].append(torch.stack([st.done_prob.float() for st in steps], 1))
+        rows["p_teacher"].append(p_teacher[:, first:first + horizon].float())
+        rows["real"].append(terminated[:, first:first + horizon].float())
+        rows["valid"].append(mask[:, first:first + horizon].float())
+        agree = {}
+        for k, real in obs_tokens.items():
+            predicted = torch.stack([st.obs_tokens[k] for st in steps], 1)  # o_1 .. o_H
+            target = real[:, first + 1:first + 1 + horizon]
+            agree[k] = (predicted == target).flatten(2).float().mean(-1)
+        rows["agree"].append(agree)
+        # o_(t+1) is a stored observation only when step t is inside the episode and not its last
+        rows["agree_valid"].append(mask[:, first + 1:first + 1 + horizon].float())
+    cat = {k: torch.cat(v) for k, v in rows.items() if k != "agree"}
+    valid = cat["valid"]
+    return {"segments": int(len(starts)), "count": [int(c) for c in valid.sum(0)],
+            "rate": masked_mean(cat["real"], valid),
+            "p_open": masked_mean(cat["p_open"], valid), "p_teacher": masked_mean(cat["p_teacher"], valid),
+            "token_agreement": {k: masked_mean(torch.cat([a[k] for a in rows["agree"]]), cat["agree_valid"])
+                                for k in rows["agree"][0]}}
+
+
+@torch.no_grad()
+def imagination(agent, dm, rollouts: int, batch_size: int = 64) -> dict:
+    """The controller's own rollouts from its own batches (see the module doc)."""
+    probs, dones = [], []
+    for done in range(0, rollouts, batch_size):
+        batch = dm.sample(PlanStep("controller", batch_size=min(batch_size, rollouts - done)))
+        ro = agent.controller.rollout(batch)
+        probs.append(ro.done_prob.float())
+        dones.append(ro.dones.float())
+    p, d = torch.cat(probs), torch.cat(dones)
+    # alive at t: no sampled termination at steps before t
+    alive = torch.cat([torch.ones_like(d[:, :1]), torch.cumprod(1 - d, 1)[:, :-1]], 1)
+    return {"rollouts": int(p.shape[0]), "p": [round(float(x), 5) for x in p.mean(0)],
+            "p_alive": masked_mean(p, alive),
+            "survival": round(float(torch.prod(1 - p, 1).mean()), 5),
+            "survival_sampled": round(float(torch.cumprod(1 - d, 1)[:, -1].mean()), 5)}
+
+
+def fmt(values) -> str:
+    return " ".join("  -  " if v is None else f"{v:.3f}" for v in values)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = probe_parser(__doc__)
+    p.add_argument("--segments", type=int, default=256, help="starts probed, and imagined rollouts (default 256)")
+    p.add_argument("--horizon", type=int, default=None, help="rollout steps (default: the run's imagination horizon)")
+    p.add_argument("--newer", action="store_true", help="draw the stored-action starts from the replay's newer half")
+    args, overrides = p.parse_known_args(argv)  # the rest: the run's config overrides, e.g. --model.x 1
+    agent, dm = load_probed_run("termination_probe", args, overrides)
+    torch.manual_seed(args.seed)
+    dm.buffer.generator.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    buffer = dm.buffer
+    context = agent.world_model.world.world_model.cfg.context
+    horizon = args.horizon or agent.controller.imagination.horizon
+    out: dict = {"context": context, "horizon": horizon}
+
+    n = len(buffer)
+    terminated = np.asarray(buffer.data["terminated"][:n], dtype=bool)
+    every, newer = context_starts(buffer, context, False), context_starts(buffer, context, True)
+    if every.size == 0:
+        raise SystemExit(f"termination_probe: no stored step has the {context - 1} earlier steps in its episode "
+                         "that a world-model context needs; probe a longer run")
+    out["replay"] = {"steps": n, "terminal_steps": int(terminated.sum()), "rate": round(float(terminated.mean()), 5),
+                     "rate_newer": round(float(terminated[n // 2:].mean()), 5),
+                     "survival": round(survival(buffer, every, horizon), 5),
+                     "survival_newer": round(survival(buffer, newer, horizon), 5)}
+    pool = newer if args.newer and newer.size else every
+    starts = np.sort(rng.choice(pool, min(args.segments, pool.size), replace=False))
+    out["stored_actions"] = stored_actions(agent, buffer, starts, context, horizon)
+    out["imagination"] = imagination(agent, dm, args.segments)
+
+    r, s, im = out["replay"], out["stored_actions"], out["imagination"]
+    print(f"replay: {r['steps']} steps, {r['terminal_steps']} terminal; termination rate {r['rate']:.4f} "
+          f"(newer half {r['rate_newer']:.4f}); a start survives {horizon} steps: {r['survival']:.3f} "
+          f"(newer half {r['survival_newer']:.3f})")
+    print(f"stored actions ({s['segments']} starts{', newer half' if args.newer else ''}; context {context}), per step t:")
+    print(f"  stored termination rate:  {fmt(s['rate'])}")
+    print(f"  p(d_t) teacher forced:    {fmt(s['p_teacher'])}")
+    print(f"  p(d_t) open loop:         {fmt(s['p_open'])}")
+    for k, agreement in s["token_agreement"].items():
+        print(f"  {k} tokens equal stored:  {fmt(agreement)}")
+    print(f"imagination ({im['rollouts']} rollouts, the controller's policy), per step t:")
+    print(f"  p(d_t):                   {fmt(im['p'])}")
+    print(f"  p(d_t), not yet ended:    {fmt(im['p_alive'])}")
+    print(f"  survives {horizon} steps: {im['survival']:.3f} (by p), {im['survival_sampled']:.3f} (sampled)")
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
