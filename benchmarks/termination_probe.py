@@ -33,6 +33,9 @@ Prints readable lines, then as the LAST line one JSON object: ``context``, ``hor
 ``survival_newer``}, ``stored_actions`` {``segments``, ``count``, ``rate``, ``p_open``,
 ``p_teacher``, ``token_agreement`` {modality: per step}} (lists: one value per step),
 ``imagination`` {``rollouts``, ``p``, ``p_alive``, ``survival``, ``survival_sampled``}.
+
+A run logs the imagination's two means too: ``controller/done_prob`` (every imagined step)
+and ``controller/done_prob_alive`` (the steps the loss counts).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ import numpy as np
 import torch
 
 from _probe import load_probed_run, probe_parser
+from simulus.nn.returns import alive_mask
 from simulus.schedule import PlanStep
 
 
@@ -122,8 +126,7 @@ def imagination(agent, dm, rollouts: int, batch_size: int = 64) -> dict:
         probs.append(ro.done_prob.float())
         dones.append(ro.dones.float())
     p, d = torch.cat(probs), torch.cat(dones)
-    # alive at t: no sampled termination at steps before t
-    alive = torch.cat([torch.ones_like(d[:, :1]), torch.cumprod(1 - d, 1)[:, :-1]], 1)
+    alive = alive_mask(d)  # no sampled termination before t: the steps the controller's loss counts
     return {"rollouts": int(p.shape[0]), "p": [round(float(x), 5) for x in p.mean(0)],
             "p_alive": masked_mean(p, alive),
             "survival": round(float(torch.prod(1 - p, 1).mean()), 5),

@@ -133,3 +133,32 @@ def test_spec7_lambda_returns_hand_computed():
     G1 = 2 + 0.0  # terminated after a_1
     G0 = 1 + g * (0.5 * 20 + 0.5 * G1)
     torch.testing.assert_close(lambda_returns(r, v, d, g, lam), torch.tensor([[G0, G1, G2]]))
+
+
+def test_spec7_alive_mask_counts_steps_up_to_the_first_sampled_termination():
+    from simulus.nn.returns import alive_mask
+
+    d = torch.tensor([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    torch.testing.assert_close(alive_mask(d), torch.tensor([[1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0],
+                                                             [1.0, 0.0, 0.0, 0.0]]))
+
+
+def test_controller_logs_the_termination_rate_of_the_steps_its_loss_counts(monkeypatch):
+    """``controller/done_prob`` averages every imagined step, those after a sampled termination
+    too; ``done_prob_alive`` only the steps up to each rollout's first sampled termination."""
+    from helpers.tiny import TINY
+
+    from simulus.nn.imagination import Rollout
+    from simulus.visualize import build_agent
+
+    _, agent, _ = build_agent(TINY)
+    module = agent.controller
+    B, H, bins = 2, 3, module.net.value_fn.out_features
+    p = torch.tensor([[0.1, 0.9, 0.8], [0.2, 0.3, 0.4]])
+    dones = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+    ro = Rollout({}, torch.zeros(B, H, dtype=torch.long), torch.zeros(B, H, module.net.actor.out_features),
+                 torch.zeros(B, H + 1, bins), torch.ones(B, H), torch.zeros(B, H), p, dones)
+    monkeypatch.setattr(module, "rollout", lambda batch: ro)
+    logs = module.compute_loss({}).logs
+    assert float(logs["done_prob"]) == pytest.approx(float(p.mean()))
+    assert float(logs["done_prob_alive"]) == pytest.approx((0.1 + 0.9 + 0.2 + 0.3 + 0.4) / 5)

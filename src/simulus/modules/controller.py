@@ -10,6 +10,7 @@ import torch
 from ..nn.controller import Controller
 from ..nn.imagination import Rollout, TokenWorld, imagine
 from ..nn.outputs import StepOutput
+from ..nn.returns import alive_mask
 from ..nn.tokenizers.actions import ActionTokenizer
 from ..nn.tokenizers.multimodal import MultiModalTokenizer
 from ..nn.world_model import WorldModel
@@ -68,6 +69,11 @@ class ControllerModule(PhaseModule):
         rewards = ro.rewards(self.imagination.reward_extrinsic, w_int)
         out = self.net.loss(ro.logits, ro.actions, ro.value_logits, rewards, ro.dones,
                             critic_only=bool(batch.get("critic_only", False)), gather=self.gather)
+        # done_prob: over every imagined step, the ones after a sampled termination too (they keep
+        # rolling, and read high where the model imagines a lost episode); done_prob_alive: over the
+        # steps the loss counts, the imagined episodes' own termination rate
+        alive = alive_mask(ro.dones)
         out.logs.update(intrinsic_reward=ro.intrinsic.mean(), extrinsic_reward=ro.extrinsic.mean(),
-                        done_prob=ro.done_prob.mean())
+                        done_prob=ro.done_prob.mean(),
+                        done_prob_alive=(ro.done_prob * alive).sum() / alive.sum().clamp_min(1.0))
         return out

@@ -20,7 +20,7 @@ from ..modalities import get_modality, modality_order
 from ..spec import ActionSpec
 from .hl_gauss import HLGaussConfig, make_regression
 from .outputs import StepOutput
-from .returns import lambda_returns
+from .returns import alive_mask, lambda_returns
 from .sampling import sample_categorical
 
 
@@ -230,7 +230,7 @@ class Controller(nn.Module):
         """
         values = self.value_fn.predict(value_logits).detach()
         returns = lambda_returns(rewards, values, dones, self.cfg.gamma, self.cfg.lam)  # (B, H)
-        alive = torch.cat([torch.ones_like(dones[:, :1]), torch.cumprod(1 - dones.float(), 1)[:, :-1]], 1)
+        alive = alive_mask(dones)
         weight_sum = alive.sum().clamp_min(1.0)
         critic_loss = (self.value_fn.loss(value_logits[:, :-1], returns) * alive).sum() / weight_sum
         scale = torch.clamp(self.return_scale.update(returns if gather is None else gather(returns)), min=1.0)

@@ -31,3 +31,10 @@ def lambda_returns(
         g = rewards[..., t] + cont[..., t] * ((1 - lam) * values[..., t + 1] + lam * g)
         out.append(g)
     return torch.stack(out[::-1], -1)
+
+
+def alive_mask(dones: torch.Tensor) -> torch.Tensor:
+    """(B, H) 1 where no termination was sampled before step t (step t itself may end the
+    episode): the imagined steps an actor-critic loss counts."""
+    dones = dones.float()
+    return torch.cat([torch.ones_like(dones[:, :1]), torch.cumprod(1 - dones, 1)[:, :-1]], 1)
