@@ -24,15 +24,20 @@ modality. ``t`` counts rollout steps: step ``t`` feeds ``(o_t, a_t)`` and predic
   into states that end episodes; a teacher-forced p(d) far above it means the
   termination head itself overpredicts.
 - **imagination**: ``--segments`` controller batches' rollouts exactly as the controller
-  trains on them (its policy, the run's horizon): p(d_t) per step over every rollout and
-  over the rollouts with no sampled termination before ``t``, and the mean chance to
-  survive the horizon, beside the replay's.
+  trains on them (its policy, the run's horizon), and from the same world-model contexts
+  rollouts of actors that ignore the observation (uniform random; each action held):
+  p(d_t) per step over every rollout and over the rollouts with no sampled termination
+  before ``t``, and the mean chance to survive the horizon, beside the replay's. A world
+  model the controller can learn from ends the held actions' episodes sooner than the
+  random ones', and those sooner than the policy's (where the policy has learnt); equal
+  survival for all means the imagined outcome does not depend on the actions.
 
 Prints readable lines, then as the LAST line one JSON object: ``context``, ``horizon``,
 ``replay`` {``steps``, ``terminal_steps``, ``rate``, ``rate_newer``, ``survival``,
 ``survival_newer``}, ``stored_actions`` {``segments``, ``count``, ``rate``, ``p_open``,
 ``p_teacher``, ``token_agreement`` {modality: per step}} (lists: one value per step),
-``imagination`` {``rollouts``, ``p``, ``p_alive``, ``survival``, ``survival_sampled``}.
+``imagination`` {``rollouts``, and per actor (``policy``, ``random``, ``held <action>``):
+``p``, ``p_alive``, ``survival``}.
 
 A run logs the imagination's two means too: ``controller/done_prob`` (every imagined step)
 and ``controller/done_prob_alive`` (the steps the loss counts).
@@ -116,21 +121,49 @@ def stored_actions(agent, buffer, starts: np.ndarray, context: int, horizon: int
                                 for k in rows["agree"][0]}}
 
 
+def fixed_actors(tokenizer) -> dict:
+    """Actors that ignore the observation, name -> f(batch size) -> level indices for one step
+    (as the controller samples them): uniform random, and each discrete action held (each
+    continuous action held at -1 and at +1 in every dimension)."""
+    spec = tokenizer.spec
+    if tokenizer.continuous:
+        actors = {"random": lambda b: torch.randint(tokenizer.levels, (b, spec.n))}
+        actors.update({f"held {v:+d}": (lambda b, i=i: torch.full((b, spec.n), i))
+                       for v, i in ((-1, 0), (1, tokenizer.levels - 1))})
+        return actors
+    return {"random": lambda b: torch.randint(spec.n, (b,)),
+            **{f"held {k}": (lambda b, k=k: torch.full((b,), k)) for k in range(spec.n)}}
+
+
+def summarize(p: torch.Tensor) -> dict:
+    """Per-step p(d_t) over every rollout and over the not-yet-ended ones (terminations sampled
+    from ``p``), and the chance to survive the horizon."""
+    alive = alive_mask(torch.bernoulli(p))
+    return {"p": [round(float(x), 5) for x in p.mean(0)], "p_alive": masked_mean(p, alive),
+            "survival": round(float(torch.prod(1 - p, 1).mean()), 5)}
+
+
 @torch.no_grad()
 def imagination(agent, dm, rollouts: int, batch_size: int = 64) -> dict:
-    """The controller's own rollouts from its own batches (see the module doc)."""
-    probs, dones = [], []
+    """The controller's own rollouts from its own batches, and rollouts of :func:`fixed_actors`
+    from the same world-model contexts (see the module doc)."""
+    module = agent.controller
+    world, context, horizon = module.world, module.world.world_model.cfg.context, module.imagination.horizon
+    actors = fixed_actors(world.action_tokenizer)
+    probs: dict[str, list] = {"policy": [], **{name: [] for name in actors}}
     for done in range(0, rollouts, batch_size):
         batch = dm.sample(PlanStep("controller", batch_size=min(batch_size, rollouts - done)))
-        ro = agent.controller.rollout(batch)
-        probs.append(ro.done_prob.float())
-        dones.append(ro.dones.float())
-    p, d = torch.cat(probs), torch.cat(dones)
-    alive = alive_mask(d)  # no sampled termination before t: the steps the controller's loss counts
-    return {"rollouts": int(p.shape[0]), "p": [round(float(x), 5) for x in p.mean(0)],
-            "p_alive": masked_mean(p, alive),
-            "survival": round(float(torch.prod(1 - p, 1).mean()), 5),
-            "survival_sampled": round(float(torch.cumprod(1 - d, 1)[:, -1].mean()), 5)}
+        probs["policy"].append(module.rollout(batch).done_prob.float())
+        tokens = world.encode(batch["obs"], batch.get("obs_tokens"))
+        action_tokens = world.action_tokens(batch["actions"])
+        b, L = batch["mask"].shape
+        for name, pick in actors.items():
+            world.reset({k: v[:, L - context:L - 1] for k, v in tokens.items()}, action_tokens[:, L - context:L - 1])
+            steps = world.rollout({k: v[:, L - 1] for k, v in tokens.items()},
+                                  lambda t, _obs: world.action_tokenizer.index_to_tokens(pick(b)), horizon)
+            probs[name].append(torch.stack([st.done_prob.float() for st in steps], 1))
+    out = {name: summarize(torch.cat(p)) for name, p in probs.items()}
+    return {"rollouts": int(sum(len(p) for p in probs["policy"])), **out}
 
 
 def fmt(values) -> str:
@@ -177,10 +210,12 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"  p(d_t) open loop:         {fmt(s['p_open'])}")
     for k, agreement in s["token_agreement"].items():
         print(f"  {k} tokens equal stored:  {fmt(agreement)}")
-    print(f"imagination ({im['rollouts']} rollouts, the controller's policy), per step t:")
-    print(f"  p(d_t):                   {fmt(im['p'])}")
-    print(f"  p(d_t), not yet ended:    {fmt(im['p_alive'])}")
-    print(f"  survives {horizon} steps: {im['survival']:.3f} (by p), {im['survival_sampled']:.3f} (sampled)")
+    print(f"imagination ({im['rollouts']} rollouts from the controller's batches), per step t:")
+    for name, a in im.items():
+        if name == "rollouts":
+            continue
+        print(f"  {name:>8}: p(d_t) {fmt(a['p'])}")
+        print(f"  {'':>8}  not yet ended {fmt(a['p_alive'])}; survives {horizon} steps: {a['survival']:.3f}")
     print(json.dumps(out))
     return out
 

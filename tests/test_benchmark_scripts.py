@@ -140,8 +140,11 @@ def test_termination_probe_compares_imagined_and_stored_terminations(fit_tiny, t
     assert list(stored["token_agreement"]) == ["vector"]
     assert all(a is None or 0.0 <= a <= 1.0 for a in stored["token_agreement"]["vector"])
     imagined = result["imagination"]
-    assert imagined["rollouts"] == 8 and len(imagined["p"]) == len(imagined["p_alive"]) == 3
-    assert all(0.0 <= p <= 1.0 for p in imagined["p"]) and 0.0 <= imagined["survival"] <= 1.0
+    assert imagined["rollouts"] == 8 and set(imagined) == {"rollouts", "policy", "random", "held 0", "held 1"}
+    for actor in ("policy", "random", "held 0", "held 1"):
+        a = imagined[actor]
+        assert len(a["p"]) == len(a["p_alive"]) == 3 and all(0.0 <= p <= 1.0 for p in a["p"]), actor
+        assert 0.0 <= a["survival"] <= 1.0 and a["p_alive"][0] == a["p"][0], actor  # step 0: every rollout alive
 
 
 def test_termination_probe_survival_counts_terminations_inside_the_horizon():
@@ -166,6 +169,38 @@ def test_termination_probe_survival_counts_terminations_inside_the_horizon():
     assert probe.survival(buffer, np.array([3, 4, 8]), 2) == pytest.approx(2 / 3)  # 3 ends at once; 4 cut; 8 open
     np.testing.assert_array_equal(probe.context_starts(buffer, 2, newer=False), [1, 2, 3, 5, 7, 8, 9])
     np.testing.assert_array_equal(probe.context_starts(buffer, 2, newer=True), [5, 7, 8, 9])
+
+
+def test_controller_only_trains_the_controller_alone_from_a_checkpoint(fit_tiny, tiny_config, tmp_path):
+    """benchmarks/controller_only.py on a tiny CartPole run: a measurement before the first update
+    and after every ``--every``, the run's optimiser state loaded, and nothing written to the run."""
+    fit_tiny("--trainer.callbacks", "[]", "--trainer.logger", "false")
+    ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    before = sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "run").rglob("*"))
+    stamp = ckpt.stat().st_mtime_ns
+    result = _last_json([str(ROOT / "benchmarks" / "controller_only.py"), "--config", tiny_config,
+                         "--checkpoint", str(ckpt), "--updates", "3", "--every", "2", "--episodes", "2",
+                         "--rollouts", "4", "--batch-size", "4"])
+    assert result["updates"] == 3 and result["batch_size"] == 4
+    assert [c["updates"] for c in result["curve"]] == [0, 2, 3]
+    assert all(c["real_mean"] >= 1 and 0.0 <= c["imagined_survival"] <= 1.0 for c in result["curve"])
+    assert sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "run").rglob("*")) == before
+    assert ckpt.stat().st_mtime_ns == stamp
+
+
+def test_controller_only_continues_the_runs_controller_optimiser(fit_tiny, tiny_config, tmp_path):
+    """The controller's AdamW state comes from the checkpoint (its step count is the run's
+    controller updates), not a fresh optimiser."""
+    fit_tiny("--trainer.callbacks", "[]", "--trainer.logger", "false")
+    from simulus.visualize import load_run
+
+    ckpt = str(tmp_path / "run" / "checkpoints" / "last.ckpt")
+    agent, _ = load_run(tiny_config, ckpt)
+    opt = _script("controller_only").controller_optimizer(agent, ckpt)
+    saved = torch.load(ckpt, map_location="cpu", weights_only=True)["optimizer_states"]
+    steps = {float(s["step"]) for s in opt.state_dict()["state"].values()}
+    assert len(steps) == 1 and steps.pop() > 0
+    assert opt.state_dict()["state"].keys() == saved[list(agent.active_phases).index("controller")]["state"].keys()
 
 
 def test_vq_pole_study_splits_token_changes_by_whether_the_patch_changed():
