@@ -5,7 +5,8 @@ controller alone, in imagination, from a checkpoint, and watch its real returns.
         --checkpoint runs/suite/cartpole_pixels/seed_0/checkpoints/last.ckpt --updates 400 --every 100
 
 Loads the checkpoint with its replay (``simulus.visualize.load_run``) and the controller's
-optimiser state (its AdamW moments and step count, as the run left them), freezes the
+optimiser state (its AdamW moments and step count, as the run left them; its lr and weight
+decay from the config, so ``--model.optim.controller.lr 2e-4`` tries another), freezes the
 tokenizer and the world model, and runs ``--updates`` more controller updates exactly as
 the controller phase does (its batches from the replay, its rollouts, loss, gradient
 clipping and optimiser). Before the first update and after every ``--every``: the mean
@@ -38,12 +39,17 @@ from simulus.schedule import PlanStep
 
 
 def controller_optimizer(agent, checkpoint: str) -> torch.optim.Optimizer:
-    """The controller's optimiser with the checkpoint's state for it, when the run had one."""
+    """The controller's optimiser with the checkpoint's state for it (AdamW's moments and step
+    count), when the run had one; its hyperparameters (lr, weight decay, betas) are the
+    config's, so an override such as ``--model.optim.controller.lr`` applies."""
     opt = agent.controller.configure_optimizers()
+    hyper = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
     states = torch.load(checkpoint, map_location="cpu", weights_only=True).get("optimizer_states") or []
     phases = list(agent.active_phases)
     if "controller" in phases and len(states) == len(phases):
         opt.load_state_dict(states[phases.index("controller")])
+        for group, h in zip(opt.param_groups, hyper):
+            group.update(h)
     return opt
 
 

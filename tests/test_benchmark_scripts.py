@@ -190,13 +190,14 @@ def test_controller_only_trains_the_controller_alone_from_a_checkpoint(fit_tiny,
 
 def test_controller_only_continues_the_runs_controller_optimiser(fit_tiny, tiny_config, tmp_path):
     """The controller's AdamW state comes from the checkpoint (its step count is the run's
-    controller updates), not a fresh optimiser."""
+    controller updates), not a fresh optimiser; its lr from the config (an override applies)."""
     fit_tiny("--trainer.callbacks", "[]", "--trainer.logger", "false")
     from simulus.visualize import load_run
 
     ckpt = str(tmp_path / "run" / "checkpoints" / "last.ckpt")
-    agent, _ = load_run(tiny_config, ckpt)
+    agent, _ = load_run(tiny_config, ckpt, "--model.optim.controller.lr", "0.00005")
     opt = _script("controller_only").controller_optimizer(agent, ckpt)
+    assert {g["lr"] for g in opt.param_groups} == {0.00005}
     saved = torch.load(ckpt, map_location="cpu", weights_only=True)["optimizer_states"]
     steps = {float(s["step"]) for s in opt.state_dict()["state"].values()}
     assert len(steps) == 1 and steps.pop() > 0
