@@ -44,7 +44,12 @@ def controller_optimizer(agent, checkpoint: str) -> torch.optim.Optimizer:
     config's, so an override such as ``--model.optim.controller.lr`` applies."""
     opt = agent.controller.configure_optimizers()
     hyper = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
-    states = torch.load(checkpoint, map_location="cpu", weights_only=True).get("optimizer_states") or []
+    try:
+        states = torch.load(checkpoint, map_location="cpu", weights_only=True).get("optimizer_states") or []
+    except FileNotFoundError:
+        raise SystemExit(f"controller_only: {checkpoint} disappeared after its weights were loaded (a live run's "
+                         "ModelCheckpoint deletes its older epoch files): probe a copy, <dir>/checkpoints/<file>.ckpt "
+                         "with <dir>/replay linked to the run's replay") from None
     phases = list(agent.active_phases)
     if "controller" in phases and len(states) == len(phases):
         opt.load_state_dict(states[phases.index("controller")])
