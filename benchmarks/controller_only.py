@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> dict:
         module.net.eval()
         returns = run_episodes(agent, lambda s: dm.make_env(train=False, seed=s), args.episodes, 10,
                                args.temperature, seed=1_000_003 * (args.seed + 7) + done)
-        survival = imagination(agent, dm, args.rollouts)["policy"]["survival"]
+        survival = imagination(agent, dm, args.rollouts, fixed=False)["policy"]["survival"]
         module.net.train()
         curve.append({"updates": done, "real_mean": round(float(np.mean(returns)), 3),
                       "real_std": round(float(np.std(returns)), 3), "imagined_survival": survival,

@@ -144,16 +144,18 @@ def summarize(p: torch.Tensor) -> dict:
 
 
 @torch.no_grad()
-def imagination(agent, dm, rollouts: int, batch_size: int = 64) -> dict:
-    """The controller's own rollouts from its own batches, and rollouts of :func:`fixed_actors`
-    from the same world-model contexts (see the module doc)."""
+def imagination(agent, dm, rollouts: int, batch_size: int = 64, fixed: bool = True) -> dict:
+    """The controller's own rollouts from its own batches, and (``fixed``) rollouts of
+    :func:`fixed_actors` from the same world-model contexts (see the module doc)."""
     module = agent.controller
     world, context, horizon = module.world, module.world.world_model.cfg.context, module.imagination.horizon
-    actors = fixed_actors(world.action_tokenizer)
+    actors = fixed_actors(world.action_tokenizer) if fixed else {}
     probs: dict[str, list] = {"policy": [], **{name: [] for name in actors}}
     for done in range(0, rollouts, batch_size):
         batch = dm.sample(PlanStep("controller", batch_size=min(batch_size, rollouts - done)))
         probs["policy"].append(module.rollout(batch).done_prob.float())
+        if not actors:
+            continue
         tokens = world.encode(batch["obs"], batch.get("obs_tokens"))
         action_tokens = world.action_tokens(batch["actions"])
         b, L = batch["mask"].shape
