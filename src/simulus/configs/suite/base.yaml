@@ -26,11 +26,14 @@ model:
     controller: {steps: 40, batch_size: 64, start_after: 2}
   tokenizer:
     # a small VQ-VAE for 64x64 frames: 4 downsamplings -> 4x4 = 16 tokens (the paper's 8x8 =
-    # 64 tokens make a CPU world-model step ~3x dearer) of the paper's 512 codes; embed_dim =
-    # the WM d_model (the codebook vectors are the WM image-token embeddings). Entries chosen
-    # less than once a batch are restarted (not in the paper): without restarts 15-30 of the
-    # 512 stay alive and a CartPole pole tilted 0..16 degrees gets one and the same tokens.
-    image: {base_channels: 16, channel_mult: [1, 2, 4, 4, 4], embed_dim: 64, codebook_size: 512,
+    # 64 tokens make a CPU world-model step ~3x dearer) of 128 codes; embed_dim = the WM
+    # d_model (the codebook vectors are the WM image-token embeddings). Entries chosen less
+    # than once a batch are restarted (not in the paper): without restarts 15-30 entries stay
+    # alive and a CartPole pole tilted 0..16 degrees gets one and the same tokens. 128, not
+    # the paper's 512: with restarts 512 live entries split a patch so finely that 28% of
+    # tokens change between frames where the patch's pixels do not (128: 10%), which the
+    # world model must then predict (benchmarks/vq_pole_study.py; README, pixel section).
+    image: {base_channels: 16, channel_mult: [1, 2, 4, 4, 4], embed_dim: 64, codebook_size: 128,
             perceptual_weight: 0.0, restart_unused_codes: 1.0}
   world_model:
     retnet:
