@@ -54,7 +54,7 @@ def starts_inside_episodes(buffer, n: int, before: int, after: int, rng: np.rand
     size = len(buffer)
     idx = np.arange(size)
     episode_start = buffer.data["episode_start"][:size]
-    episode_end = buffer._episode_end(idx)
+    episode_end = buffer.episode_end(idx)
     ok = (idx - episode_start >= before) & (episode_end - idx >= after) & (idx >= size // 2)
     valid = np.nonzero(ok)[0]
     if valid.size == 0:

@@ -58,18 +58,15 @@ from simulus.schedule import PlanStep
 def context_starts(buffer, context: int, newer: bool) -> np.ndarray:
     """Stored steps with at least ``context - 1`` earlier steps in their episode (where an
     imagination may start; ``newer``: the replay's newer half only)."""
-    idx = np.arange(len(buffer))
-    ok = idx - buffer.data["episode_start"][: len(buffer)] >= context - 1
-    if newer:
-        ok &= idx >= len(buffer) // 2
-    return np.nonzero(ok)[0]
+    starts = buffer.steps_with_history(context - 1)
+    return starts[starts >= len(buffer) // 2] if newer else starts
 
 
 def survival(buffer, starts: np.ndarray, horizon: int) -> float:
     """Share of ``starts`` whose episode does not terminate within the ``horizon`` steps
     ``s .. s + horizon - 1`` (an open episode, or one cut by a time limit, survives)."""
     n = len(buffer)
-    end = buffer._episode_end(starts)
+    end = buffer.episode_end(starts)
     terminated = np.asarray(buffer.data["terminated"][:n], dtype=bool)
     ends_inside = (end <= starts + horizon - 1) & terminated[end]
     return float(1.0 - ends_inside.mean()) if starts.size else float("nan")
@@ -97,9 +94,8 @@ def stored_actions(agent, buffer, starts: np.ndarray, context: int, horizon: int
         _, p_teacher = wm_module.net.predict_blocks({k: v[:, :-1] for k, v in obs_tokens.items()}, act_tokens[:, :-1],
                                                     codebook)
         # open loop: real blocks up to o_0, then the model's own observations
-        world.reset({k: v[:, :first] for k, v in obs_tokens.items()}, act_tokens[:, :first])
-        steps = list(world.rollout({k: v[:, first] for k, v in obs_tokens.items()},
-                                   lambda t, _obs: act_tokens[:, first + t], horizon))
+        o_0 = world.start(obs_tokens, act_tokens, context, at=first)
+        steps = list(world.rollout(o_0, lambda t, _obs: act_tokens[:, first + t], horizon))
         rows["p_open"].append(torch.stack([st.done_prob.float() for st in steps], 1))
         rows["p_teacher"].append(p_teacher[:, first:first + horizon].float())
         rows["real"].append(terminated[:, first:first + horizon].float())
@@ -158,11 +154,10 @@ def imagination(agent, dm, rollouts: int, batch_size: int = 64, fixed: bool = Tr
             continue
         tokens = world.encode(batch["obs"], batch.get("obs_tokens"))
         action_tokens = world.action_tokens(batch["actions"])
-        b, L = batch["mask"].shape
+        b = batch["mask"].shape[0]
         for name, pick in actors.items():
-            world.reset({k: v[:, L - context:L - 1] for k, v in tokens.items()}, action_tokens[:, L - context:L - 1])
-            steps = world.rollout({k: v[:, L - 1] for k, v in tokens.items()},
-                                  lambda t, _obs: world.action_tokenizer.index_to_tokens(pick(b)), horizon)
+            o_0 = world.start(tokens, action_tokens, context)
+            steps = world.rollout(o_0, lambda t, _obs: world.action_tokenizer.index_to_tokens(pick(b)), horizon)
             probs[name].append(torch.stack([st.done_prob.float() for st in steps], 1))
     out = {name: summarize(torch.cat(p)) for name, p in probs.items()}
     return {"rollouts": int(sum(len(p) for p in probs["policy"])), **out}

@@ -154,17 +154,13 @@ def test_termination_probe_survival_counts_terminations_inside_the_horizon():
 
     probe = _script("termination_probe")
 
-    class Buffer:  # episodes [0..3] terminated at 3, [4..5] truncated at 5, [6..9] open
-        data = {"terminated": np.array([0, 0, 0, 1, 0, 0, 0, 0, 0, 0], bool),
-                "episode_start": np.array([0, 0, 0, 0, 4, 4, 6, 6, 6, 6])}
+    from simulus.data.buffer import ReplayBuffer
+    from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
 
-        def __len__(self):
-            return 10
-
-        def _episode_end(self, idx):
-            return np.array([3, 3, 3, 3, 5, 5, 9, 9, 9, 9])[idx]
-
-    buffer = Buffer()
+    # episodes [0..3] terminated at 3, [4..5] truncated at 5, [6..9] open
+    buffer = ReplayBuffer(ObsSpec((ModalitySpec("vector", (1,)),)), ActionSpec("discrete", 2), capacity=10)
+    for t in range(10):
+        buffer.add({"vector": np.zeros(1, np.float32)}, 0, 0.0, t == 3, t == 5)
     assert probe.survival(buffer, np.array([0, 1, 2]), 2) == pytest.approx(2 / 3)  # start 2's steps 2, 3 end it
     assert probe.survival(buffer, np.array([3, 4, 8]), 2) == pytest.approx(2 / 3)  # 3 ends at once; 4 cut; 8 open
     np.testing.assert_array_equal(probe.context_starts(buffer, 2, newer=False), [1, 2, 3, 5, 7, 8, 9])

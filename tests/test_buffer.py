@@ -32,6 +32,13 @@ def test_segments_are_padded_after_the_episode_end():
     assert batch["rewards"][batch["mask"] == 0].abs().sum() == 0
 
 
+def test_steps_with_history_and_episode_end():
+    buf = _buffer(open_last=True)  # episodes [0, 5), [5, 8), [8, 15) (open)
+    np.testing.assert_array_equal(buf.steps_with_history(0), np.arange(15))
+    np.testing.assert_array_equal(buf.steps_with_history(2), [2, 3, 4, 7, 10, 11, 12, 13, 14])
+    np.testing.assert_array_equal(buf.episode_end(np.array([0, 4, 5, 9])), [4, 4, 7, 14])  # open: the newest step
+
+
 def test_segments_at_given_starts_stop_at_the_episode_end_or_at_given_ends():
     buf = _buffer()  # episodes [0, 5), [5, 8), [8, 15); step t stores vector (t, episode)
     batch = buf.segments(np.array([3, 6, 9]), 4)

@@ -190,6 +190,31 @@ def test_spec7_imagination_shapes_and_context_alignment(action):
     assert all(p.grad is None for p in nets.world_model.parameters())
 
 
+def test_spec7_world_start_feeds_the_context_blocks_before_its_step():
+    """TokenWorld.start(context, at) = reset on steps at-context+1 .. at-1, returning o_at: its
+    first rollout step equals the world model's step after observing exactly those blocks."""
+    nets = _nets(context=3)
+    world = TokenWorld(nets.world_model, nets.action_tokenizer)
+    tokens, act_tok, _ = _batch(nets, b=2, T=6)
+    nets.world_model.eval()
+    torch.manual_seed(0)
+    o = world.start(tokens, act_tok, 3, at=4)
+    for k in tokens:
+        torch.testing.assert_close(o[k], tokens[k][:, 4])
+    first = world.step(o, act_tok[:, 4])
+    torch.manual_seed(0)
+    world.reset({k: v[:, 2:4] for k, v in tokens.items()}, act_tok[:, 2:4])
+    ref = world.step({k: v[:, 4] for k, v in tokens.items()}, act_tok[:, 4])
+    torch.testing.assert_close(first.done_prob, ref.done_prob)
+    torch.testing.assert_close(first.reward, ref.reward)
+    # the default ends at the last step; a context of one step feeds no block
+    assert all(torch.equal(v, tokens[k][:, 5]) for k, v in world.start(tokens, act_tok, 3).items())
+    world.start(tokens, act_tok, 1, at=0)
+    assert world.state is None
+    with pytest.raises(ValueError, match="context of 4 steps ending at step 2"):
+        world.start(tokens, act_tok, 4, at=2)
+
+
 def test_spec7_imagination_rejects_padded_context():
     nets = _nets(context=2)
     tokens, act_tok, acts = _batch(nets, b=2, T=4)

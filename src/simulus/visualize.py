@@ -81,8 +81,7 @@ def open_loop_rollout(agent, obs: dict[str, torch.Tensor], actions: torch.Tensor
         tokens = world.encode(obs)
         act_tokens = world.action_tokens(actions.to(agent.device))
         T = act_tokens.shape[1]
-        world.reset({k: v[:, : context - 1] for k, v in tokens.items()}, act_tokens[:, : context - 1])
-        first = {k: v[:, context - 1] for k, v in tokens.items()}
+        first = world.start(tokens, act_tokens, context, at=context - 1)
         steps = world.rollout(first, lambda t, _obs: act_tokens[:, context - 1 + t], T - context)
         predicted = [step.obs_tokens for step in steps]
         return world.decode({k: torch.stack([p[k] for p in predicted], 1) for k in tokens})

@@ -193,9 +193,15 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def _episode_end(self, idx: np.ndarray) -> np.ndarray:
+    def episode_end(self, idx: np.ndarray) -> np.ndarray:
+        """The last stored step of each step's episode (of the open episode: the newest step)."""
         end = self.data["episode_end"][idx]
         return np.where(end < 0, self.size - 1, end)
+
+    def steps_with_history(self, before: int) -> np.ndarray:
+        """Stored steps with at least ``before`` earlier steps in their episode, ascending (where
+        an imagination with a ``before + 1``-step world-model context may start)."""
+        return np.nonzero(np.arange(self.size) - self.data["episode_start"][: self.size] >= before)[0]
 
     def _gather(self, idx: np.ndarray, mask: np.ndarray) -> dict[str, torch.Tensor]:
         d = self.data
@@ -251,7 +257,7 @@ class ReplayBuffer:
         start's episode (the newest step for an episode still open)."""
         starts = np.asarray(starts)
         idx = starts[:, None] + np.arange(length)
-        end = (self._episode_end(starts) if ends is None else np.asarray(ends))[:, None]
+        end = (self.episode_end(starts) if ends is None else np.asarray(ends))[:, None]
         mask = idx <= end
         return self._gather(np.minimum(idx, end), mask)
 
@@ -260,7 +266,7 @@ class ReplayBuffer:
         ``context - 1`` earlier steps in its episode; earlier steps outside the
         episode are padding (mask 0)."""
         self._require(n)
-        valid = np.nonzero(np.arange(self.size) - self.data["episode_start"][: self.size] >= context - 1)[0]
+        valid = self.steps_with_history(context - 1)
         if valid.size == 0:
             raise RuntimeError(f"no stored episode has the {context} steps an imagination context needs")
         ends = valid[self._randint(valid.size, n)]

@@ -65,6 +65,19 @@ class TokenWorld:
         if action_tokens is not None and action_tokens.shape[1] > 0:
             self.state = self.world_model.observe(None, obs_tokens, action_tokens, self.codebook)
 
+    def start(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor, context: int,
+              at: int | None = None) -> dict[str, torch.Tensor]:
+        """Start a sequence from the ``context`` real steps ending at step ``at`` (default: the
+        last) of (B, T, ...) tokens: :meth:`reset` with steps ``at - context + 1 .. at - 1``
+        (observation and action) as context; returns o_at (B, ...), the observation a
+        :meth:`rollout` starts from."""
+        at = action_tokens.shape[1] - 1 if at is None else at
+        if not 1 <= context <= at + 1:
+            raise ValueError(f"a context of {context} steps ending at step {at} does not fit a sequence")
+        ctx = slice(at - context + 1, at)
+        self.reset({k: v[:, ctx] for k, v in obs_tokens.items()}, action_tokens[:, ctx])
+        return {k: v[:, at] for k, v in obs_tokens.items()}
+
     def step(self, obs_tokens: dict[str, torch.Tensor], action_tokens: torch.Tensor,
              temperature: float = 1.0) -> WorldModelStep:
         """Feed the block (o_t, a_t) (B, ...); predict o_(t+1), r_t, d_t and the disagreement."""
@@ -124,8 +137,7 @@ def imagine(world: TokenWorld, controller: Controller, obs_tokens: dict[str, tor
         raise ValueError("the world-model context steps of every segment must be real (mask 1)")
     action_tokens = world.action_tokens(actions)
     with torch.no_grad():
-        ctx = slice(L - context, L - 1)
-        world.reset({k: v[:, ctx] for k, v in obs_tokens.items()}, action_tokens[:, ctx])
+        obs = world.start(obs_tokens, action_tokens, context)
         state = burn_in(controller, {k: v[:, : L - 1] for k, v in obs_tokens.items()}, actions[:, : L - 1],
                         mask[:, : L - 1], world.codebook)
     seq_obs, seq_act, seq_logits, seq_vlogits, ext, intr, dprob, dones = ([] for _ in range(8))
@@ -142,7 +154,6 @@ def imagine(world: TokenWorld, controller: Controller, obs_tokens: dict[str, tor
         state = controller.feed_action(state, controller.index_to_action(index))
         return world.action_tokenizer.index_to_tokens(index)
 
-    obs = {k: v[:, L - 1] for k, v in obs_tokens.items()}
     for step in world.rollout(obs, act, horizon):
         ext.append(step.reward)
         intr.append(step.jsd)
