@@ -1,7 +1,8 @@
 """Does a VQ-VAE, trained alone on CartPole frames, give the pole's angle its own tokens?
 
     python benchmarks/vq_pole_study.py                                    # the suite base's VQ-VAE
-    python benchmarks/vq_pole_study.py --codebook-size 64 --restart 0     # the earlier base
+    python benchmarks/vq_pole_study.py --codebook-size 512                # the base until 2026-12-21
+    python benchmarks/vq_pole_study.py --codebook-size 64 --restart 0     # the base before that
     python benchmarks/vq_pole_study.py --channel-mult 1 2 4 4 --restart 0 # 8x8 tokens
 
 Collects ``--frames`` random-policy CartPole-v1 frames through the project's pixel wrapper
@@ -74,7 +75,7 @@ def consecutive_changes(tok, frames: torch.Tensor, starts: torch.Tensor) -> dict
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--channel-mult", type=int, nargs="+", default=[1, 2, 4, 4, 4])
-    p.add_argument("--codebook-size", type=int, default=512)
+    p.add_argument("--codebook-size", type=int, default=128, help="entries (default 128, the suite base's; the paper's: 512)")
     p.add_argument("--restart", type=float, default=1.0, help="restart_unused_codes (0: none, the paper's VQ-VAE)")
     p.add_argument("--frames", type=int, default=8000)
     p.add_argument("--updates", type=int, default=1000)
