@@ -20,10 +20,11 @@ def probe_parser(doc: str) -> argparse.ArgumentParser:
     return p
 
 
-def load_probed_run(name: str, args: argparse.Namespace, overrides: list[str]):
+def load_probed_run(name: str, args: argparse.Namespace, overrides: list[str], with_state: bool = False):
     """(agent, datamodule) of ``args.checkpoint`` (``simulus.visualize.load_run``) at one
-    thread; ``overrides``: the run's config overrides (e.g. ``--model.x 1``)."""
+    thread; ``overrides``: the run's config overrides (e.g. ``--model.x 1``); ``with_state``:
+    (agent, datamodule, the checkpoint's dict)."""
     if not Path(args.checkpoint).is_file():
         raise SystemExit(f"{name}: no checkpoint at {args.checkpoint}")
     torch.set_num_threads(1)
-    return load_run(args.config, args.checkpoint, *overrides)
+    return load_run(args.config, args.checkpoint, *overrides, with_state=with_state)

@@ -38,18 +38,13 @@ from simulus.evaluation.evaluator import run_episodes
 from simulus.schedule import PlanStep
 
 
-def controller_optimizer(agent, checkpoint: str) -> torch.optim.Optimizer:
-    """The controller's optimiser with the checkpoint's state for it (AdamW's moments and step
-    count), when the run had one; its hyperparameters (lr, weight decay, betas) are the
+def controller_optimizer(agent, checkpoint: dict) -> torch.optim.Optimizer:
+    """The controller's optimiser with the ``checkpoint``'s state for it (AdamW's moments and
+    step count), when the run had one; its hyperparameters (lr, weight decay, betas) are the
     config's, so an override such as ``--model.optim.controller.lr`` applies."""
     opt = agent.controller.configure_optimizers()
     hyper = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
-    try:
-        states = torch.load(checkpoint, map_location="cpu", weights_only=True).get("optimizer_states") or []
-    except FileNotFoundError:
-        raise SystemExit(f"controller_only: {checkpoint} disappeared after its weights were loaded (a live run's "
-                         "ModelCheckpoint deletes its older epoch files): probe a copy, <dir>/checkpoints/<file>.ckpt "
-                         "with <dir>/replay linked to the run's replay") from None
+    states = checkpoint.get("optimizer_states") or []
     phases = list(agent.active_phases)
     if "controller" in phases and len(states) == len(phases):
         opt.load_state_dict(states[phases.index("controller")])
@@ -67,14 +62,15 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--temperature", type=float, default=0.5, help="the test episodes' policy temperature")
     p.add_argument("--rollouts", type=int, default=128, help="imagined rollouts per measurement (default 128)")
     args, overrides = p.parse_known_args(argv)  # the rest: the run's config overrides
-    agent, dm = load_probed_run("controller_only", args, overrides)
+    agent, dm, checkpoint = load_probed_run("controller_only", args, overrides, with_state=True)
     torch.manual_seed(args.seed)
     dm.buffer.generator.manual_seed(args.seed)
     module = agent.controller
     batch_size = args.batch_size or dm.schedule.controller.batch_size
     for frozen in (agent.tokenizer, agent.world_model):
         frozen.requires_grad_(False)
-    opt = controller_optimizer(agent, args.checkpoint)
+    opt = controller_optimizer(agent, checkpoint)
+    del checkpoint  # its tensors are in the agent and the optimiser now
     curve, t0 = [], time.perf_counter()
 
     def measure(done: int) -> None:

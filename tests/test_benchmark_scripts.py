@@ -191,8 +191,8 @@ def test_controller_only_continues_the_runs_controller_optimiser(fit_tiny, tiny_
     from simulus.visualize import load_run
 
     ckpt = str(tmp_path / "run" / "checkpoints" / "last.ckpt")
-    agent, _ = load_run(tiny_config, ckpt, "--model.optim.controller.lr", "0.00005")
-    opt = _script("controller_only").controller_optimizer(agent, ckpt)
+    agent, _, state = load_run(tiny_config, ckpt, "--model.optim.controller.lr", "0.00005", with_state=True)
+    opt = _script("controller_only").controller_optimizer(agent, state)
     assert {g["lr"] for g in opt.param_groups} == {0.00005}
     saved = torch.load(ckpt, map_location="cpu", weights_only=True)["optimizer_states"]
     steps = {float(s["step"]) for s in opt.state_dict()["state"].values()}

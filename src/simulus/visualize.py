@@ -45,16 +45,18 @@ def _without_fit_arguments(config: str) -> str:
     return yaml.safe_dump(data, sort_keys=False)
 
 
-def load_run(config: str, checkpoint: str, *overrides: str):
+def load_run(config: str, checkpoint: str, *overrides: str, with_state: bool = False):
     """The agent and replay DataModule of a checkpoint, ready for inspection:
-    networks and replay buffer restored, in eval mode, on the CPU."""
+    networks and replay buffer restored, in eval mode, on the CPU. ``with_state``: also the
+    checkpoint's dict as read (its optimiser states, loops), for a probe that needs more of
+    it without reading the file again (a live run may replace it in between)."""
     _, agent, dm = build_agent(config, *overrides)
     state = torch.load(checkpoint, map_location="cpu", weights_only=True)  # tensors and plain data only: a checkpoint cannot run code
     agent.load_state_dict(state["state_dict"])
     # the run directory is the checkpoint's (<run>/checkpoints/<file>): its replay steps are read there
     dm.inspect_state(state[type(dm).__qualname__], Path(checkpoint).resolve().parent.parent)
     agent.eval()
-    return agent, dm
+    return (agent, dm, state) if with_state else (agent, dm)
 
 
 @torch.no_grad()
