@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 import torch
-from pole_token_sweep import render_sweep, sweep_stats
+from pole_token_sweep import consecutive_changes, render_sweep, sweep_stats
 
 
 def random_frames(n: int, seed: int, with_starts: bool = False):
@@ -52,24 +52,6 @@ def random_frames(n: int, seed: int, with_starts: bool = False):
     env.close()
     frames = torch.from_numpy(np.stack(frames))
     return (frames, torch.tensor(starts)) if with_starts else frames
-
-
-def consecutive_changes(tok, frames: torch.Tensor, starts: torch.Tensor) -> dict:
-    """Token changes between consecutive frames of an episode (``frames`` (N, H, W, 3) uint8,
-    ``starts`` (N,) bool), split by whether the token's patch has identical pixels in both."""
-    with torch.no_grad():
-        tokens = torch.cat([tok.encode(chunk) for chunk in frames.split(256)])  # (N, g * g)
-    grid = int(round(tokens.shape[1] ** 0.5))
-    patch = frames.shape[1] // grid
-    pair = ~starts[1:]  # frame i + 1 follows frame i in the same episode
-    before, after = frames[:-1][pair].int(), frames[1:][pair].int()
-    diff = (before - after).abs().sum(-1).view(-1, grid, patch, grid, patch).amax((2, 4)).reshape(-1, grid * grid)
-    static = diff == 0
-    changed = tokens[:-1][pair] != tokens[1:][pair]
-    share = lambda m: round(float(changed[m].float().mean()), 4) if m.any() else None
-    return {"pairs": int(pair.sum()), "static_patches": round(float(static.float().mean()), 4),
-            "static_change": share(static), "moving_change": share(~static),
-            "codes_per_position": round(float(np.mean([len(set(tokens[:, j].tolist())) for j in range(tokens.shape[1])])), 2)}
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -200,13 +200,14 @@ def test_controller_only_continues_the_runs_controller_optimiser(fit_tiny, tiny_
     assert opt.state_dict()["state"].keys() == saved[list(agent.active_phases).index("controller")]["state"].keys()
 
 
-def test_vq_pole_study_splits_token_changes_by_whether_the_patch_changed():
+def test_consecutive_changes_split_token_changes_by_whether_the_patch_changed():
     """consecutive_changes: identical consecutive frames change no token; a pair across an
     episode boundary is not a pair; a frame that differs in one patch counts that patch as moving
     (its neighbours' tokens may change too: the encoder sees past a patch)."""
     from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig
 
-    study = _script("vq_pole_study")
+    study = _script("pole_token_sweep")  # vq_pole_study.py counts with the same function
+    assert _script("vq_pole_study").consecutive_changes.__module__ == "pole_token_sweep"
     torch.manual_seed(0)
     tok = ImageTokenizer(ImageTokenizerConfig(base_channels=8, channel_mult=[1, 1, 1, 1, 1], embed_dim=8,
                                               codebook_size=16, perceptual_weight=0.0)).eval()
@@ -242,7 +243,9 @@ def test_pole_token_sweep_renders_the_angles_and_reads_a_pixel_runs_tokens(tmp_p
                    check=True, capture_output=True, timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
     result = _last_json([str(ROOT / "benchmarks" / "pole_token_sweep.py"), "--config", str(run / "config.yaml"),
                          "--checkpoint", str(run / "checkpoints" / "last.ckpt"), "--degrees", "0", "8", "16",
-                         "--cart-x", "0"])
+                         "--cart-x", "0", "--pairs", "8"])
+    pairs = result["stored_pairs"]  # 8 consecutive stored frames of the replay's newer half
+    assert pairs["pairs"] == 8 and 0.0 <= pairs["static_patches"] <= 1.0 and 1 <= pairs["codes_per_position"] <= 16
     sweep = result["sweeps"]["0.0"]
     assert len(sweep["tokens"]) == 3 and all(len(t) == 16 for t in sweep["tokens"])  # 4x4 tokens a frame
     assert 1 <= sweep["distinct"] <= 3 and len(sweep["changes"]) == 2
