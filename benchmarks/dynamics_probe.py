@@ -51,12 +51,8 @@ from simulus.visualize import open_loop_rollout
 def starts_inside_episodes(buffer, n: int, before: int, after: int, rng: np.random.Generator) -> np.ndarray:
     """Up to ``n`` stored steps of the replay's newer half with at least ``before`` earlier and
     ``after`` later steps in their episode, drawn without replacement."""
-    size = len(buffer)
-    idx = np.arange(size)
-    episode_start = buffer.data["episode_start"][:size]
-    episode_end = buffer.episode_end(idx)
-    ok = (idx - episode_start >= before) & (episode_end - idx >= after) & (idx >= size // 2)
-    valid = np.nonzero(ok)[0]
+    valid = buffer.steps_with_history(before)
+    valid = valid[(buffer.episode_end(valid) - valid >= after) & (valid >= len(buffer) // 2)]
     if valid.size == 0:
         raise SystemExit(f"dynamics_probe: no stored step of the replay's newer half has {before} earlier and "
                          f"{after} later steps in its episode; lower --horizon / --mc-steps or probe a longer run")
