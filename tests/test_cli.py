@@ -189,3 +189,19 @@ def test_configs_by_name_from_any_directory(tmp_path, monkeypatch, capsys):
     cli = SimulusCLI(args=["fit", "--config", "tiny", "--trainer.max_epochs", "1",
                            "--trainer.default_root_dir", str(tmp_path / "r")])
     assert cli.datamodule.env_steps == 40
+
+
+def test_a_stopped_tokenizer_keeps_its_version_and_the_cached_tokens(fit_tiny):
+    """``model.schedule.tokenizer.stop_after``: the tokenizer updates in epoch 1 only; later
+    epochs reuse the replay's cached tokens (the version does not move) while the world
+    model and the controller go on."""
+    cli = fit_tiny("--data.env.id", "Breakout", "--trainer.max_epochs", "3",
+                   "--model.schedule.collection_epochs", "3", "--model.schedule.tokenizer.stop_after", "1")
+    agent, trainer = cli.model, cli.trainer
+    assert int(agent.tokenizer.version) == 2  # 2 updates, in epoch 1
+    steps = {phase: min(int(s["step"]) for s in opt.state.values() if "step" in s)
+             for phase, opt in zip(agent.active_phases, trainer.optimizers)}
+    assert steps["tokenizer"] == 2 and steps["world_model"] == 3 * 2
+    buffer = cli.datamodule.buffer
+    cached = buffer._token_version[: len(buffer)]
+    assert (cached[cached >= 0] == 2).all() and (cached == 2).any()

@@ -23,6 +23,13 @@ class PhaseConfig:
     """Samples per update (frames for the tokenizer, segments otherwise); Atari: 128, 32, 128."""
     start_after: int = 0
     """The phase runs from epoch start_after + 1 on (1-based epochs); Atari: 5, 25, 50."""
+    stop_after: int | None = None
+    """The phase's last epoch (1-based); None, as in the paper: to the end of training. A
+    tokenizer that stops keeps its version, so the replay's cached tokens stay valid."""
+
+    def runs_in(self, n: int) -> bool:
+        """Whether the phase updates in 1-based epoch ``n``."""
+        return bool(self.steps) and n > self.start_after and (self.stop_after is None or n <= self.stop_after)
 
 
 @dataclass
@@ -55,7 +62,7 @@ class Schedule:
             cfg: PhaseConfig = getattr(self, name)
             if name == "tokenizer" and not tokenizer_trainable:
                 continue
-            if cfg.steps and n > cfg.start_after:
+            if cfg.runs_in(n):
                 step = PlanStep(name, batch_size=cfg.batch_size, critic_only=critic_only and name == "controller")
                 steps.extend([step] * cfg.steps)
         return EpochPlan(epoch, tuple(steps))
@@ -79,6 +86,9 @@ class Schedule:
             if cfg.steps < 0 or cfg.batch_size < 1 or cfg.start_after < 0:
                 problems.append(f"{name}: steps, batch_size and start_after must be non-negative (batch >= 1)")
                 continue
+            if cfg.stop_after is not None and cfg.stop_after <= cfg.start_after:
+                problems.append(f"{name}: stop_after ({cfg.stop_after}) must be larger than start_after "
+                                f"({cfg.start_after}), or null to train to the end")
             if cfg.steps and max_epochs is not None and 0 <= max_epochs <= cfg.start_after:
                 # a short run (a smoke test, world-model pre-training) is allowed: say so, don't refuse
                 warnings.warn(f"{name} starts after epoch {cfg.start_after} but training ends at epoch {max_epochs}: "

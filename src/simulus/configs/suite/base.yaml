@@ -21,7 +21,11 @@ model:
   schedule:
     env_steps_per_epoch: 400
     collection_epochs: 50
-    tokenizer: {steps: 40, batch_size: 64, start_after: 0}   # image tasks only (nothing to train otherwise)
+    # image tasks only (nothing to train otherwise). The tokenizer stops after 25 epochs (1,000
+    # updates, 10K frames; not in the paper, which trains it to the end): the world model then
+    # learns on fixed tokens, and the replay's cached tokens stay valid, so epochs stop
+    # re-encoding every sampled frame (README, pixel section).
+    tokenizer: {steps: 40, batch_size: 64, start_after: 0, stop_after: 25}
     world_model: {steps: 40, batch_size: 32, start_after: 1}
     controller: {steps: 40, batch_size: 64, start_after: 2}
   tokenizer:
