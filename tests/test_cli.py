@@ -205,3 +205,25 @@ def test_a_stopped_tokenizer_keeps_its_version_and_the_cached_tokens(fit_tiny):
     buffer = cli.datamodule.buffer
     cached = buffer._token_version[: len(buffer)]
     assert (cached[cached >= 0] == 2).all() and (cached == 2).any()
+
+
+def test_a_copied_run_resumed_in_its_new_place_leaves_the_original_alone(tmp_path, fit_tiny):
+    """A run's saved config.yaml names its directory as the logger's save_dir; a copy of the run
+    resumed with that config writes into the copy, not into (and pruning) the original."""
+    import shutil
+
+    from simulus.cli import SimulusCLI
+
+    fit_tiny(run="a", *("--model.schedule.collection_epochs", "3"))
+    original = tmp_path / "a"
+    before = {p.name: p.stat().st_mtime_ns for p in (original / "checkpoints").iterdir()}
+    config_before = (original / "config.yaml").read_bytes()
+    copy = tmp_path / "b"
+    shutil.copytree(original, copy, symlinks=True)
+    SimulusCLI(args=["fit", "--config", str(copy / "config.yaml"), "--trainer.default_root_dir", str(copy),
+                     "--ckpt_path", str(copy / "checkpoints" / "last.ckpt"), "--trainer.max_epochs", "3"])
+    assert {p.name: p.stat().st_mtime_ns for p in (original / "checkpoints").iterdir()} == before
+    assert (original / "config.yaml").read_bytes() == config_before
+    assert not list(original.glob("results.*.json"))
+    assert (copy / "checkpoints" / "epoch=2-step=12.ckpt").exists()
+    assert str(copy) in (copy / "config.yaml").read_text()

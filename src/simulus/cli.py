@@ -356,8 +356,33 @@ class SimulusCLI(LightningCLI):
             trainer["callbacks"] = callbacks
         if trainer.get("logger") in (None, True):
             # scalars against env steps, phase timings, hp_metric = the final score (simulus.logger)
-            trainer["logger"] = {"class_path": "simulus.logger.SimulusTensorBoardLogger",
+            trainer["logger"] = {"class_path": SIMULUS_LOGGER,
                                  "init_args": {"save_dir": trainer["default_root_dir"], "name": "", "version": ""}}
+        else:
+            logger_follows_run_dir(trainer)
+
+
+SIMULUS_LOGGER = "simulus.logger.SimulusTensorBoardLogger"
+
+
+def logger_follows_run_dir(trainer) -> None:
+    """The Simulus logger's ``save_dir`` is the run directory (``trainer.default_root_dir``).
+
+    Lightning writes checkpoints, ``config.yaml`` and the scalars into the logger's
+    directory. A run's saved ``config.yaml`` names that run's directory there, so a run
+    started from it elsewhere (a copy of a run resumed in its new place, a new run from an
+    old run's config) would write into, and prune the checkpoints of, the old run. Its
+    ``save_dir`` is set to this run's directory instead, and that is said."""
+    loggers = trainer.get("logger")
+    for logger in loggers if isinstance(loggers, list) else [loggers]:
+        if not isinstance(logger, (dict, Namespace)) or logger.get("class_path") != SIMULUS_LOGGER:
+            continue
+        args = logger.get("init_args")
+        root = str(trainer["default_root_dir"])
+        if args is not None and args.get("save_dir") not in (None, root):
+            rank_zero_info(f"trainer.logger's save_dir {args.get('save_dir')} (from the config) is not this run's "
+                           f"directory: the run logs and checkpoints into {root} (trainer.default_root_dir)")
+            args["save_dir"] = root
 
 
 def expand_config_args(argv: list[str]) -> list[str]:
