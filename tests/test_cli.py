@@ -214,7 +214,7 @@ def test_a_copied_run_resumed_in_its_new_place_leaves_the_original_alone(tmp_pat
 
     from simulus.cli import SimulusCLI
 
-    fit_tiny(run="a", *("--model.schedule.collection_epochs", "3"))
+    fit_tiny("--model.schedule.collection_epochs", "3", run="a")
     original = tmp_path / "a"
     before = {p.name: p.stat().st_mtime_ns for p in (original / "checkpoints").iterdir()}
     config_before = (original / "config.yaml").read_bytes()

@@ -373,12 +373,11 @@ def logger_follows_run_dir(trainer) -> None:
     started from it elsewhere (a copy of a run resumed in its new place, a new run from an
     old run's config) would write into, and prune the checkpoints of, the old run. Its
     ``save_dir`` is set to this run's directory instead, and that is said."""
-    loggers = trainer.get("logger")
+    loggers, root = trainer.get("logger"), str(trainer["default_root_dir"])
     for logger in loggers if isinstance(loggers, list) else [loggers]:
         if not isinstance(logger, (dict, Namespace)) or logger.get("class_path") != SIMULUS_LOGGER:
             continue
         args = logger.get("init_args")
-        root = str(trainer["default_root_dir"])
         if args is not None and args.get("save_dir") not in (None, root):
             rank_zero_info(f"trainer.logger's save_dir {args.get('save_dir')} (from the config) is not this run's "
                            f"directory: the run logs and checkpoints into {root} (trainer.default_root_dir)")
