@@ -8,7 +8,7 @@ model on segments of ``--segment`` blocks that end at each stored step with a no
 reward, at each terminal step, and at ``--others`` uniformly drawn other steps, and
 reads its reward prediction and termination probability at the segment's last step.
 A sparse-reward task whose controller starts before the world model predicts its rare
-rewards learns from imagined episodes without them (README, the MiniGrid diagnosis).
+rewards learns from imagined episodes without them (docs/learning_suite.md, the MiniGrid diagnosis).
 
 Prints readable lines, then as the LAST line one JSON object: ``steps``,
 ``rewarded_steps``, ``terminal_steps`` and, for ``rewarded`` / ``terminal`` / ``other``

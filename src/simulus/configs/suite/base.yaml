@@ -24,7 +24,7 @@ model:
     # image tasks only (nothing to train otherwise). The tokenizer stops after 25 epochs (1,000
     # updates, 10K frames; not in the paper, which trains it to the end): the world model then
     # learns on fixed tokens, and the replay's cached tokens stay valid, so epochs stop
-    # re-encoding every sampled frame (README, pixel section).
+    # re-encoding every sampled frame (docs/learning_suite.md, CartPole from pixels).
     tokenizer: {steps: 40, batch_size: 64, start_after: 0, stop_after: 25}
     world_model: {steps: 40, batch_size: 32, start_after: 1}
     controller: {steps: 40, batch_size: 64, start_after: 2}
@@ -36,7 +36,7 @@ model:
     # alive and a CartPole pole tilted 0..16 degrees gets one and the same tokens. 128, not
     # the paper's 512: with restarts 512 live entries split a patch so finely that 28% of
     # tokens change between frames where the patch's pixels do not (128: 10%), which the
-    # world model must then predict (benchmarks/vq_pole_study.py; README, pixel section).
+    # world model must then predict (benchmarks/vq_pole_study.py; docs/learning_suite.md, CartPole from pixels).
     image: {base_channels: 16, channel_mult: [1, 2, 4, 4, 4], embed_dim: 64, codebook_size: 128,
             perceptual_weight: 0.0, restart_unused_codes: 1.0}
   world_model:

@@ -20,4 +20,4 @@ model:
       batch_size: 16         # as dmc_cartpole_balance.yaml: 120 updates of 16 segments, 0.3 updates an env
       steps: 120             # step (the base: 0.1). Resuming finished 0.1 runs for 25 epochs at 120 updates on
                              # their replay (batch 32), no new env steps, raised the final 42.8 -> 66.0 and
-                             # 24.4 -> 68.3 (README, pixel section)
+                             # 24.4 -> 68.3 (docs/learning_suite.md, CartPole from pixels)

@@ -20,11 +20,11 @@ model:
       batch_size: 16         # as configs/dmc.yaml: 16 segments of 20 blocks, the base's tokens per update
       steps: 120             # 0.3 updates an agent step, 3x the base (configs/dmc.yaml: 0.6; configs/atari.yaml:
                              # 1.0): at the base's 0.1 every seed stayed at the random score until the
-                             # last 20K env steps (README)
+                             # last 20K env steps (docs/learning_suite.md)
   world_model:
     context: 1               # as configs/dmc.yaml
     segment_blocks: 20       # as configs/dmc.yaml: imagination feeds context + horizon = 21 blocks; on
-                             # 10-block segments the world model degrades past block 10 (README)
+                             # 10-block segments the world model degrades past block 10 (docs/learning_suite.md)
   controller:
     shared_backbone: false   # as configs/dmc.yaml
   imagination:
