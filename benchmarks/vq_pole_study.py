@@ -4,6 +4,7 @@
     python benchmarks/vq_pole_study.py --codebook-size 512                # the base until 2026-12-21
     python benchmarks/vq_pole_study.py --codebook-size 64 --restart 0     # the base before that
     python benchmarks/vq_pole_study.py --channel-mult 1 2 4 4 --restart 0 # 8x8 tokens
+    python benchmarks/vq_pole_study.py --patch-local                      # each patch encoded alone
 
 Collects ``--frames`` random-policy CartPole-v1 frames through the project's pixel wrapper
 (64x64 RGB), trains an image tokenizer of the learning suite's shape on them for
@@ -59,6 +60,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--channel-mult", type=int, nargs="+", default=[1, 2, 4, 4, 4])
     p.add_argument("--codebook-size", type=int, default=128, help="entries (default 128, the suite base's; the paper's: 512)")
     p.add_argument("--restart", type=float, default=1.0, help="restart_unused_codes (0: none, the paper's VQ-VAE)")
+    p.add_argument("--patch-local", action="store_true", help="patch_local: encode each token's patch alone")
     p.add_argument("--frames", type=int, default=8000)
     p.add_argument("--updates", type=int, default=1000)
     p.add_argument("--batch", type=int, default=64)
@@ -74,7 +76,7 @@ def main(argv: list[str] | None = None) -> dict:
     frames = random_frames(args.frames, args.seed)
     tok = ImageTokenizer(ImageTokenizerConfig(base_channels=16, channel_mult=args.channel_mult, embed_dim=64,
                                               codebook_size=args.codebook_size, perceptual_weight=0.0,
-                                              restart_unused_codes=args.restart))
+                                              restart_unused_codes=args.restart, patch_local=args.patch_local))
     opt = torch.optim.AdamW(tok.trainable_parameters(), lr=3e-4, weight_decay=0.01)
     t0, logs = time.perf_counter(), {}
     for i in range(args.updates):
@@ -90,6 +92,7 @@ def main(argv: list[str] | None = None) -> dict:
                   f"usage {logs['codebook_usage']:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True)
     tok.eval()
     result: dict = {"channel_mult": args.channel_mult, "codebook_size": args.codebook_size, "restart": args.restart,
+                    "patch_local": args.patch_local,
                     "updates": args.updates, "recon": logs.get("recon"), "perplexity": logs.get("codebook_perplexity"),
                     "usage": logs.get("codebook_usage"), "sweeps": {}}
     degrees = [float(d) for d in range(17)]

@@ -474,3 +474,43 @@ def test_restarts_keep_more_of_the_codebook_in_use():
 def test_restart_settings_are_checked(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         ImageTokenizerConfig(perceptual_weight=0.0, **bad)
+
+
+# ---------------------------------------------------------------------- patch-local encoder (not in SPEC 2)
+def test_patch_local_encoding_is_off_by_default_as_in_the_paper():
+    """The paper's encoder sees the whole frame: a change in one corner moves the encoder
+    features of patches far from it (which is what makes static patches' tokens change)."""
+    model = _small()
+    assert model.config.patch_local is False
+    x = _square_frames(1)
+    y = x.clone()
+    y[0, :8, :8] = 0  # top-left patch only
+    with torch.no_grad():
+        far = (model.encoder_features(x) - model.encoder_features(y))[0, :, 2:, 2:]
+    assert far.abs().max() > 1e-4
+
+
+def test_patch_local_tokens_of_a_patch_depend_on_its_pixels_only():
+    model = _small(patch_local=True)
+    x = _square_frames(3)
+    y = x.clone()
+    y[:, 20:28, 36:44] = torch.tensor([10, 200, 30], dtype=torch.uint8)  # inside patch (row 1, col 2)
+    with torch.no_grad():
+        diff = (model.encoder_features(x) - model.encoder_features(y)).abs().amax(dim=(0, 1))  # (4, 4)
+    changed = diff > 0
+    assert changed[1, 2] and changed.sum() == 1, diff
+
+
+def test_patch_local_features_equal_encoding_each_patch_alone():
+    model = _small(patch_local=True)
+    x = _square_frames(2)
+    with torch.no_grad():
+        z = model.encoder_features(x)                        # (2, D, 4, 4)
+        for r, c in [(0, 0), (1, 3), (3, 2)]:
+            patch = x[:, 16 * r:16 * r + 16, 16 * c:16 * c + 16]
+            h = patch.permute(0, 3, 1, 2).float().mul(2 / 255).sub(1)
+            alone = model.encoder.local(h)                    # (2, D, 1, 1)
+            torch.testing.assert_close(z[:, :, r, c], alone[:, :, 0, 0], rtol=1e-5, atol=1e-5)
+    tokens = model.encode(x)
+    out = model(x)
+    assert torch.equal(out.tokens, tokens) and out.reconstruction.shape == (2, 3, 64, 64)

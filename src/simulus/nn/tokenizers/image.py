@@ -95,6 +95,14 @@ class ImageTokenizerConfig:
     uniform share. 1.0 restarts an entry used less than once per batch."""
     usage_decay: float = 0.99
     """Decay of the per-entry running mean of assignments that ``restart_unused_codes`` reads."""
+    patch_local: bool = False
+    """Encode each token's patch alone, not in the paper (False, the default: the paper's
+    encoder, whose receptive field spans the frame). True cuts the frame into the latent
+    grid's ``2^k x 2^k`` patches (k downsamplings) and runs the encoder on each by itself,
+    zero-padded at its borders, so that a token depends on its own patch's pixels only: a
+    patch whose pixels do not change keeps its token. The decoder still sees the whole
+    grid. With the frame-wide encoder, moving CartPole's cart changes tokens in patches
+    where no pixel changed (docs/learning_suite.md, CartPole from pixels)."""
 
     def __post_init__(self) -> None:
         self.channel_mult = tuple(int(m) for m in self.channel_mult)
@@ -216,11 +224,27 @@ class _Encoder(nn.Module):
         self.norm_out = nn.GroupNorm(cfg.num_groups, chs[-1], eps=cfg.norm_eps)
         self.conv_out = nn.Conv2d(chs[-1], cfg.embed_dim, kernel_size=3, padding=1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.patch_local = cfg.patch_local
+        self.patch = 2 ** (len(chs) - 1)
+
+    def local(self, x: torch.Tensor) -> torch.Tensor:
+        """The conv stack on ``x`` ``(N, C, H, W)`` as one picture: ``(N, D, H / p, W / p)``."""
         h = self.conv_in(x)
         for block in self.blocks:
             h = block(h)
         return self.conv_out(F.silu(self.norm_out(h)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.patch_local:
+            return self.local(x)
+        n, c, height, width = x.shape
+        p = self.patch
+        rows, cols = height // p, width // p
+        patches = x.reshape(n, c, rows, p, cols, p).permute(0, 2, 4, 1, 3, 5).reshape(n * rows * cols, c, p, p)
+        if x.is_contiguous(memory_format=torch.channels_last):
+            patches = patches.contiguous(memory_format=torch.channels_last)
+        z = self.local(patches)  # (n * rows * cols, D, 1, 1)
+        return z.reshape(n, rows, cols, -1).permute(0, 3, 1, 2)
 
 
 class _Decoder(nn.Module):
