@@ -10,7 +10,8 @@ CartPole-v1 with the cart at rest at each ``--cart-x`` and the pole at each angl
 ``--degrees`` (default 0, 1, ..., 16), resized as the run's env resizes its frames,
 encodes the frames with the checkpoint's image tokenizer, and counts, per cart
 position, the distinct token sets over the sweep and the tokens that change from
-one angle to the next (a tokenizer blind to the angle reads 1 and zeros).
+one angle to the next (a tokenizer blind to the angle reads 1 and zeros), and the
+widest span of angles with one and the same tokens (``blind_degrees``).
 
 Then, on ``--pairs`` consecutive frames of one episode from the replay's newer half, how
 often a token changes from one frame to the next where its patch's pixels are identical
@@ -19,7 +20,7 @@ and where they differ (``moving_change``), and the distinct tokens each grid pos
 takes over those frames (``codes_per_position``), as ``vq_pole_study.py`` counts them.
 
 Prints readable lines, then as the LAST line one JSON object: ``degrees``, ``tokens``
-(per frame), and per cart position ``distinct`` and ``changes`` (per step of the sweep),
+(per frame), and per cart position ``distinct``, ``changes`` (per step of the sweep), ``blind_degrees``,
 plus ``changes_10_13`` (tokens changed between 10 and 13 degrees, around the end), and
 ``stored_pairs`` (the counts above; absent with ``--pairs 0``).
 """
@@ -47,10 +48,15 @@ def render_sweep(size: int, cart_x: float, degrees: list[float]) -> torch.Tensor
     return torch.from_numpy(np.stack(frames))
 
 
-def sweep_stats(tokens: torch.Tensor) -> dict:
-    """Tokens (angles, tokens_per_obs) of one sweep -> ``distinct`` token sets and the
-    tokens that ``changes`` from each angle to the next."""
-    return {"distinct": len({tuple(t) for t in tokens.tolist()}), "changes": (tokens[1:] != tokens[:-1]).sum(1).tolist()}
+def sweep_stats(tokens: torch.Tensor, degrees: list[float]) -> dict:
+    """Tokens (angles, tokens_per_obs) of one sweep -> ``distinct`` token sets, the tokens
+    that ``changes`` from each angle to the next, and ``blind_degrees``: the widest span
+    of the sweep's angles over which the tokens stay the same (the rounding step of
+    ``cartpole_state_policies.py``: above about 3 degrees no policy on such tokens reaches 200)."""
+    changes = (tokens[1:] != tokens[:-1]).sum(1).tolist()
+    edges = [0] + [i + 1 for i, c in enumerate(changes) if c] + [len(degrees)]
+    blind = max(degrees[b - 1] - degrees[a] for a, b in zip(edges[:-1], edges[1:]))
+    return {"distinct": len({tuple(t) for t in tokens.tolist()}), "changes": changes, "blind_degrees": blind}
 
 
 def consecutive_changes(tok, frames: torch.Tensor, starts: torch.Tensor) -> dict:
@@ -102,13 +108,14 @@ def main(argv: list[str] | None = None) -> dict:
     for x in args.cart_x:
         with torch.no_grad():
             tokens = image.encode(render_sweep(size, x, args.degrees))
-        sweep = sweep_stats(tokens)
+        sweep = sweep_stats(tokens, args.degrees)
         changes = sweep["changes"]
         between = [i for i, d in enumerate(args.degrees[:-1]) if 10 <= d < 13]
         sweep.update(changes_10_13=int(sum(changes[i] for i in between)), tokens=tokens.tolist())
         out["sweeps"][str(x)] = sweep
         print(f"cart at x={x:+.2f}: {sweep['distinct']} distinct token sets over {len(args.degrees)} angles; "
-              f"tokens changed per step {changes} ({sweep['changes_10_13']} between 10 and 13 degrees)")
+              f"tokens changed per step {changes} ({sweep['changes_10_13']} between 10 and 13 degrees); "
+              f"the widest span of angles with one and the same tokens: {sweep['blind_degrees']:g} degrees")
     if args.pairs > 0:
         out["stored_pairs"] = c = consecutive_changes(image, *stored_pairs(dm.buffer, args.pairs, args.seed))
         print(f"stored frames ({c['pairs']} consecutive pairs, the replay's newer half): a token changes on "

@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
         f = shots.float() / 255
         moved = ((f[1:] - f[:-1]).abs().sum(-1) > 0.1).any(0)
         err = (recon - f).abs().sum(-1)
-        sweep = {**sweep_stats(tokens),
+        sweep = {**sweep_stats(tokens, degrees),
                  "pole_err": round(float(err[:, moved].mean()), 4), "all_err": round(float(err.mean()), 4)}
         result["sweeps"][str(x)] = sweep
         print(f"cart at x={x:+.2f}: {sweep['distinct']} distinct token sets over 17 angles, "

@@ -249,3 +249,29 @@ def test_pole_token_sweep_renders_the_angles_and_reads_a_pixel_runs_tokens(tmp_p
     sweep = result["sweeps"]["0.0"]
     assert len(sweep["tokens"]) == 3 and all(len(t) == 16 for t in sweep["tokens"])  # 4x4 tokens a frame
     assert 1 <= sweep["distinct"] <= 3 and len(sweep["changes"]) == 2
+
+
+def test_sweep_stats_blind_degrees_is_the_widest_span_of_one_token_set():
+    """pole_token_sweep.sweep_stats: ``blind_degrees`` spans the angles whose tokens do not
+    change (a tokenizer blind to the whole sweep reads its full width; one changing at every
+    step reads 0)."""
+    stats = _script("pole_token_sweep").sweep_stats
+    degrees = [0.0, 2.0, 4.0, 6.0, 8.0]
+    tokens = torch.tensor([[1, 1], [1, 1], [1, 2], [1, 2], [1, 2]])
+    assert stats(tokens, degrees) == {"distinct": 2, "changes": [0, 1, 0, 0], "blind_degrees": 4.0}
+    assert stats(torch.zeros(5, 2, dtype=torch.long), degrees)["blind_degrees"] == 8.0
+    assert stats(torch.arange(5)[:, None], degrees)["blind_degrees"] == 0.0
+
+
+def test_cartpole_state_policies_need_the_angular_velocity_to_pass_200():
+    """benchmarks/cartpole_state_policies.py: on the true state, pushing towards the lean
+    stays far below the pixel task's 200 and angle + angular velocity balances; with the
+    angle rounded to 0.5 degrees, its one-step difference (a memory of the previous frame)
+    passes 200 where the rounded angle alone does not."""
+    pytest.importorskip("gymnasium")
+    result = _last_json([str(ROOT / "benchmarks" / "cartpole_state_policies.py"), "--episodes", "10",
+                         "--degrees", "0.5"])
+    policies = result["policies"]
+    assert policies["sign(angle)"][0] < 100 < 450 < policies["sign(angle + 0.5 angular velocity)"][0]
+    (row,) = result["rounded"]
+    assert row["degrees"] == 0.5 and row["angle_only"] < 100 < 200 < row["angle_and_difference"]
