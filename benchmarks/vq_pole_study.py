@@ -10,7 +10,7 @@ Collects ``--frames`` random-policy CartPole-v1 frames through the project's pix
 (64x64 RGB), trains an image tokenizer of the learning suite's shape on them for
 ``--updates`` AdamW steps of ``--batch`` frames (restarting unused codebook entries after
 each step when ``--restart`` > 0, as the tokenizer phase does), then renders the pole at
-0..16 degrees with the cart at rest at each ``--cart-x`` (``pole_token_sweep.render_sweep``)
+each of ``--degrees`` (0..16) with the cart at rest at each ``--cart-x`` (``pole_token_sweep.render_sweep``)
 and reports, per cart position, the distinct token sets over the sweep, the tokens changed
 per degree, and the reconstruction's mean L1 error (summed over RGB) on the pixels the pole
 sweeps (``pole_err``) and on the whole frame (``all_err``). Then, on ``--pairs`` consecutive
@@ -60,11 +60,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--channel-mult", type=int, nargs="+", default=[1, 2, 4, 4, 4])
     p.add_argument("--codebook-size", type=int, default=128, help="entries (default 128, the suite base's; the paper's: 512)")
     p.add_argument("--restart", type=float, default=1.0, help="restart_unused_codes (0: none, the paper's VQ-VAE)")
+    p.add_argument("--restart-draw", choices=["uniform", "error"], default="uniform",
+                   help="restart_draw: where restarted entries land (error: where the codebook fits worst)")
     p.add_argument("--patch-local", action="store_true", help="patch_local: encode each token's patch alone")
     p.add_argument("--frames", type=int, default=8000)
     p.add_argument("--updates", type=int, default=1000)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--cart-x", type=float, nargs="+", default=[0.0, 1.0])
+    p.add_argument("--degrees", type=float, nargs="+", default=[float(d) for d in range(17)])
     p.add_argument("--pairs", type=int, default=1000, help="held-out frames for the consecutive-frame check")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
@@ -76,7 +79,8 @@ def main(argv: list[str] | None = None) -> dict:
     frames = random_frames(args.frames, args.seed)
     tok = ImageTokenizer(ImageTokenizerConfig(base_channels=16, channel_mult=args.channel_mult, embed_dim=64,
                                               codebook_size=args.codebook_size, perceptual_weight=0.0,
-                                              restart_unused_codes=args.restart, patch_local=args.patch_local))
+                                              restart_unused_codes=args.restart, restart_draw=args.restart_draw,
+                                              patch_local=args.patch_local))
     opt = torch.optim.AdamW(tok.trainable_parameters(), lr=3e-4, weight_decay=0.01)
     t0, logs = time.perf_counter(), {}
     for i in range(args.updates):
@@ -91,11 +95,11 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"update {i}: recon {logs['recon']:.5f}, perplexity {logs['codebook_perplexity']:.1f}, "
                   f"usage {logs['codebook_usage']:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True)
     tok.eval()
-    result: dict = {"channel_mult": args.channel_mult, "codebook_size": args.codebook_size, "restart": args.restart,
+    result: dict = {"channel_mult": args.channel_mult, "codebook_size": args.codebook_size, "restart": args.restart, "restart_draw": args.restart_draw,
                     "patch_local": args.patch_local,
                     "updates": args.updates, "recon": logs.get("recon"), "perplexity": logs.get("codebook_perplexity"),
                     "usage": logs.get("codebook_usage"), "sweeps": {}}
-    degrees = [float(d) for d in range(17)]
+    degrees = args.degrees
     for x in args.cart_x:
         shots = render_sweep(64, x, degrees)
         with torch.no_grad():
@@ -107,7 +111,8 @@ def main(argv: list[str] | None = None) -> dict:
         sweep = {**sweep_stats(tokens, degrees),
                  "pole_err": round(float(err[:, moved].mean()), 4), "all_err": round(float(err.mean()), 4)}
         result["sweeps"][str(x)] = sweep
-        print(f"cart at x={x:+.2f}: {sweep['distinct']} distinct token sets over 17 angles, "
+        print(f"cart at x={x:+.2f}: {sweep['distinct']} distinct token sets over {len(degrees)} angles "
+              f"(widest span of one set {sweep['blind_degrees']:g} degrees), "
               f"pole-pixel error {sweep['pole_err']}, frame error {sweep['all_err']}")
     held_out, starts = random_frames(args.pairs, args.seed + 1, with_starts=True)
     result["consecutive"] = c = consecutive_changes(tok, held_out, starts)

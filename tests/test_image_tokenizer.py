@@ -470,7 +470,31 @@ def test_restarts_keep_more_of_the_codebook_in_use():
     assert plain < 10 and restarted > 4 * plain, (plain, restarted)  # measured: 5.1 and 43.1 of 64
 
 
-@pytest.mark.parametrize("bad", [dict(restart_unused_codes=-1.0), dict(usage_decay=1.0), dict(usage_decay=0.0)])
+def test_error_weighted_restarts_land_where_the_codebook_fits_worst():
+    """restart_draw: error draws a restarted entry's vector in proportion to the output's
+    squared distance to its nearest entry: with one entry on the white background that most
+    patches show (patch-local encoding gives them one and the same vector), no restart lands
+    there, where uniform draws put most of them."""
+    def restarted_on_background(draw: str) -> tuple[int, int]:
+        torch.manual_seed(0)
+        model = _small(restart_unused_codes=1.0, usage_decay=0.5, patch_local=True, restart_draw=draw)
+        x = _square_frames(4)  # 64 patches, 4 of them (or a few more) not white
+        with torch.no_grad():
+            background = model(torch.full((1, 64, 64, 3), 255, dtype=torch.uint8)).z[0, :, 0, 0]
+            model.codebook.weight[0] = background
+        model.loss(x)
+        dead = model.restart_unused_codes()
+        on_background = (model.codebook.weight[dead] - background).abs().amax(1) < 1e-6
+        return int(on_background.sum()), int(dead.sum())
+
+    uniform, error = restarted_on_background("uniform"), restarted_on_background("error")
+    assert uniform[1] > 30 and uniform[0] > uniform[1] // 2, uniform
+    assert error[1] > 30 and error[0] == 0, error
+    assert _small().config.restart_draw == "uniform"
+
+
+@pytest.mark.parametrize("bad", [dict(restart_unused_codes=-1.0), dict(usage_decay=1.0), dict(usage_decay=0.0),
+                                 dict(restart_draw="kmeans")])
 def test_restart_settings_are_checked(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         ImageTokenizerConfig(perceptual_weight=0.0, **bad)

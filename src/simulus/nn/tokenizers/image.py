@@ -93,6 +93,13 @@ class ImageTokenizerConfig:
     update on average (a running mean, decay ``usage_decay``) is moved onto one of that
     update's encoder outputs, drawn at random, and its running mean starts again at the
     uniform share. 1.0 restarts an entry used less than once per batch."""
+    restart_draw: str = "uniform"
+    """How a restarted entry's new vector is drawn from the update's encoder outputs:
+    ``"uniform"`` (the default), or ``"error"``: in proportion to each output's squared
+    distance to its nearest entry (k-means++'s draw), so that restarts land where the
+    codebook fits worst rather than on the most frequent content. Where most patches
+    are one background (CartPole's white screen, patch-local encoding) uniform draws
+    put nearly every restarted entry on that background, where it dies again."""
     usage_decay: float = 0.99
     """Decay of the per-entry running mean of assignments that ``restart_unused_codes`` reads."""
     patch_local: bool = False
@@ -120,6 +127,8 @@ class ImageTokenizerConfig:
             raise ValueError("loss weights must be non-negative")
         if not self.restart_unused_codes >= 0:
             raise ValueError(f"restart_unused_codes must be >= 0 (0 disables restarts), got {self.restart_unused_codes}")
+        if self.restart_draw not in ("uniform", "error"):
+            raise ValueError(f"restart_draw must be 'uniform' or 'error', got {self.restart_draw!r}")
         if not 0.0 < self.usage_decay < 1.0:
             raise ValueError(f"usage_decay must lie in (0, 1), got {self.usage_decay}")
         if self.perceptual_weight > 0 and self.in_channels != 3:
@@ -326,7 +335,7 @@ class ImageTokenizer(ModalityTokenizer):
         if cfg.restart_unused_codes > 0:
             # running mean of assignments per update; < 0: no update seen yet
             self.register_buffer("code_usage", torch.full((cfg.codebook_size,), -1.0))
-        self._restart_pool: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._restart_pool: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None
 
         self.perceptual: LPIPS | None = None
         if cfg.perceptual_weight > 0:
@@ -466,7 +475,11 @@ class ImageTokenizer(ModalityTokenizer):
             counts = torch.bincount(out.tokens.flatten(), minlength=cfg.codebook_size).float()
             if cfg.restart_unused_codes > 0 and self.training:
                 # what restart_unused_codes needs after the optimiser step
-                self._restart_pool = (counts, z.detach().permute(0, 2, 3, 1).reshape(-1, z.shape[1]))
+                candidates = z.detach().permute(0, 2, 3, 1).reshape(-1, z.shape[1])
+                error = None
+                if cfg.restart_draw == "error":
+                    error = (z.detach() - out.z_q.detach().float()).pow(2).sum(1).reshape(-1)
+                self._restart_pool = (counts, candidates, error)
             probs = counts / counts.sum()
             entropy = -(probs * torch.log(probs.clamp_min(1e-12))).sum()
             logs = {
@@ -484,19 +497,24 @@ class ImageTokenizer(ModalityTokenizer):
         """After an optimiser step on :meth:`loss`: update each entry's running mean of
         assignments with that batch's counts, and move every entry whose mean is below
         ``config.restart_unused_codes`` onto one of the batch's encoder outputs (drawn
-        uniformly, with replacement). Returns the restarted entries as a bool mask
+        with replacement, uniformly or, with ``restart_draw: error``, in proportion to
+        the output's squared distance to its nearest entry). Returns the restarted entries as a bool mask
         ``(codebook_size,)``, or None when restarts are off or no training loss ran since
         the last call. Reads no value back to the host (no device sync)."""
         pool, self._restart_pool = self._restart_pool, None
         cfg = self.config
         if cfg.restart_unused_codes <= 0 or pool is None:
             return None
-        counts, candidates = pool
+        counts, candidates, error = pool
         usage, weight = self.code_usage, self.codebook.weight
         share = counts.sum() / cfg.codebook_size
         usage.copy_(torch.where(usage < 0, share, usage).mul_(cfg.usage_decay).add_(counts, alpha=1 - cfg.usage_decay))
         dead = usage < cfg.restart_unused_codes
-        pick = candidates[torch.randint(candidates.shape[0], (cfg.codebook_size,), device=candidates.device)]
+        if error is None:
+            drawn = torch.randint(candidates.shape[0], (cfg.codebook_size,), device=candidates.device)
+        else:  # a floor keeps the draw defined when every output sits on an entry
+            drawn = torch.multinomial(error.clamp_min(1e-12), cfg.codebook_size, replacement=True)
+        pick = candidates[drawn]
         weight.copy_(torch.where(dead[:, None], pick.to(weight.dtype), weight))
         usage.copy_(torch.where(dead, share, usage))
         return dead
