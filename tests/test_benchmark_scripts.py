@@ -249,6 +249,13 @@ def test_pole_token_sweep_renders_the_angles_and_reads_a_pixel_runs_tokens(tmp_p
     sweep = result["sweeps"]["0.0"]
     assert len(sweep["tokens"]) == 3 and all(len(t) == 16 for t in sweep["tokens"])  # 4x4 tokens a frame
     assert 1 <= sweep["distinct"] <= 3 and len(sweep["changes"]) == 2
+    # pole_action_probe.py on the same run: every input is scored and played
+    probe = _last_json([str(ROOT / "benchmarks" / "pole_action_probe.py"), "--config", str(run / "config.yaml"),
+                        "--checkpoint", str(run / "checkpoints" / "last.ckpt"), "--episodes", "4",
+                        "--test-episodes", "1", "--inputs", "tokens", "lean"])
+    assert probe["gap"] == 4 and probe["samples"] > 0 and probe["test_samples"] > 0
+    for scores in probe["inputs"].values():
+        assert 0.0 <= scores["accuracy"] <= 1.0 and 8 <= scores["return"] <= 500
 
 
 def test_sweep_stats_blind_degrees_is_the_widest_span_of_one_token_set():
@@ -275,3 +282,15 @@ def test_cartpole_state_policies_need_the_angular_velocity_to_pass_200():
     assert policies["sign(angle)"][0] < 100 < 450 < policies["sign(angle + 0.5 angular velocity)"][0]
     (row,) = result["rounded"]
     assert row["degrees"] == 0.5 and row["angle_only"] < 100 < 200 < row["angle_and_difference"]
+
+
+def test_pole_action_probe_pairs_each_frame_with_the_one_gap_steps_earlier_in_its_episode():
+    """pole_action_probe.Inputs.pairs: the earlier frame is ``gap`` steps back, or the
+    episode's first frame where the episode is younger; ``lean`` reads the later frame alone."""
+    pairs = _script("pole_action_probe").Inputs.pairs
+    x = torch.arange(7.0)[:, None]  # frame i's feature is i
+    starts = torch.tensor([True, False, False, False, True, False, False])  # episodes 0..3 and 4..6
+    out = pairs(x, starts, "tokens", 2)
+    assert out[:, 0].tolist() == [0, 0, 0, 1, 4, 4, 4] and out[:, 1].tolist() == list(range(7))
+    assert torch.equal(pairs(x, starts, "lean", 2), x)
+    assert _script("pole_action_probe").solution(torch.tensor([0.0, 0.0, 0.01, -0.1]).numpy()) == 0
