@@ -16,6 +16,9 @@ pole turns a fraction of a degree a step near upright, so the later frame alone,
 two adjacent ones, hardly show the turn):
 
 * ``pixels``: the two frames' grey levels (what any tokenizer starts from);
+* ``cart-pixels``: the grey levels of a 16-column window of the pole's rows around the
+  cart (placed by the true cart position), so that a small classifier need not learn to
+  find the cart: how much the pixels tell of the pole;
 * ``encoder``: the run's image encoder outputs before quantisation;
 * ``tokens``: the two frames' image tokens, one-hot (what the world model and, as
   codebook vectors, the controller see);
@@ -70,6 +73,18 @@ def record(size: int, episodes: int, epsilon: float, seed: int) -> dict[str, np.
             "starts": np.array(starts)}
 
 
+def cart_window(frames: torch.Tensor, cart_x: torch.Tensor, half_width: int = 8) -> torch.Tensor:
+    """Grey levels (N, rows, 2 * half_width) of the pole's rows (the upper 3/8 to 13/16 of the
+    frame) in the columns around each frame's cart (CartPole-v1 draws x in [-2.4, 2.4] across
+    the full width); white beyond the frame's edge."""
+    n, size = frames.shape[0], frames.shape[1]
+    grey = torch.nn.functional.pad(frames.float().mean(-1), (half_width, half_width), value=255.0)
+    centre = (size / 2 + cart_x * size / 4.8).round().long().clamp(0, size - 1) + half_width
+    cols = centre[:, None] + torch.arange(-half_width, half_width)[None]
+    rows = slice(size * 3 // 8, size * 13 // 16)
+    return grey[:, rows].gather(2, cols[:, None, :].expand(n, grey[:, rows].shape[1], -1))
+
+
 class Inputs:
     """What each classifier reads from two consecutive frames (earlier, later)."""
 
@@ -81,6 +96,8 @@ class Inputs:
         """(N, features) of each frame alone; the pair's features concatenate two rows."""
         if name == "pixels":
             return frames.float().mean(-1).flatten(1) / 255
+        if name == "cart-pixels":
+            return cart_window(frames, states[:, 0]).flatten(1) / 255
         if name in ("angles", "lean"):
             return states[:, 2:3] / 0.21  # radians -> about [-1, 1] at the 12-degree end
         chunks = frames.split(512)
@@ -157,8 +174,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--epsilon", type=float, default=0.3, help="random actions while recording")
     p.add_argument("--test-episodes", type=int, default=20, help="episodes each classifier plays")
     p.add_argument("--gap", type=int, default=4, help="steps between the two frames a classifier reads")
-    p.add_argument("--inputs", nargs="+", default=["pixels", "encoder", "tokens", "angles", "lean"],
-                   choices=["pixels", "encoder", "tokens", "angles", "lean"])
+    names = ["pixels", "cart-pixels", "encoder", "tokens", "angles", "lean"]
+    p.add_argument("--inputs", nargs="+", default=names, choices=names)
     args, overrides = p.parse_known_args(argv)
     agent, dm = load_probed_run("pole_action_probe", args, overrides)
     image = agent.tokenizer.net.image

@@ -294,3 +294,25 @@ def test_pole_action_probe_pairs_each_frame_with_the_one_gap_steps_earlier_in_it
     assert out[:, 0].tolist() == [0, 0, 0, 1, 4, 4, 4] and out[:, 1].tolist() == list(range(7))
     assert torch.equal(pairs(x, starts, "lean", 2), x)
     assert _script("pole_action_probe").solution(torch.tensor([0.0, 0.0, 0.01, -0.1]).numpy()) == 0
+
+
+def test_pole_action_probe_cart_window_follows_the_cart():
+    """pole_action_probe.cart_window: the same pole seen at two cart positions gives the same
+    window, and the window holds the pole (dark pixels) at both."""
+    pytest.importorskip("pygame")
+    pytest.importorskip("cv2")
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    import numpy as np
+
+    from simulus.envs.pixels import make_pixel_env
+
+    env = make_pixel_env("CartPole-v1", {"size": 64})
+    env.reset(seed=0)
+    frames = []
+    for x in (-0.9, 0.9):  # 12 of the frame's 64 columns apart: whole pixels at 64 / 4.8 a unit
+        env.unwrapped.state = np.array([x, 0.0, 0.15, 0.0])
+        frames.append(env.observation(env.unwrapped.render()))
+    env.close()
+    window = _script("pole_action_probe").cart_window(torch.from_numpy(np.stack(frames)), torch.tensor([-0.9, 0.9]))
+    assert window.shape == (2, 28, 16)
+    assert (window[0] < 200).sum() > 20 and (window[0] - window[1]).abs().max() < 40
