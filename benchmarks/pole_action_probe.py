@@ -13,15 +13,17 @@ angular velocity)`` with ``--epsilon`` random actions, renders and resizes their
 as the run's env does, and trains one small classifier (an MLP, 128 hidden units) per
 input to predict the solution's action from two frames ``--gap`` steps apart (the
 pole turns a fraction of a degree a step near upright, so the later frame alone, or
-two adjacent ones, hardly show the turn):
+two adjacent ones, hardly show the turn). Spatial inputs go through a small CNN (for
+the token grid: two 3x3 convolutions of 32 and 16 channels, as the controller's image
+encoder), the others through an MLP of 128 hidden units:
 
-* ``pixels``: the two frames' grey levels (what any tokenizer starts from);
+* ``pixels``: the two frames' grey levels (what any tokenizer starts from; a CNN);
 * ``cart-pixels``: the grey levels of a 16-column window of the pole's rows around the
   cart (placed by the true cart position), so that a small classifier need not learn to
   find the cart: how much the pixels tell of the pole;
-* ``encoder``: the run's image encoder outputs before quantisation;
-* ``tokens``: the two frames' image tokens, one-hot (what the world model and, as
-  codebook vectors, the controller see);
+* ``encoder``: the run's image encoder outputs before quantisation (a grid CNN);
+* ``tokens``: the codebook vectors of the two frames' image tokens, the controller's
+  image input (a grid CNN; the world model sees the same tokens);
 * ``angles``: the true pole angles of the two frames (the ceiling: their difference is
   the velocity);
 * ``lean``: the true pole angle of the later frame alone (the floor: no velocity).
@@ -93,19 +95,19 @@ class Inputs:
 
     @torch.no_grad()
     def per_frame(self, name: str, frames: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-        """(N, features) of each frame alone; the pair's features concatenate two rows."""
+        """Features of each frame alone, (N, F) or spatial (N, C, H, W); a pair concatenates
+        two frames' along dimension 1."""
         if name == "pixels":
-            return frames.float().mean(-1).flatten(1) / 255
+            return frames.float().mean(-1)[:, None] / 255  # (N, 1, H, W)
         if name == "cart-pixels":
             return cart_window(frames, states[:, 0]).flatten(1) / 255
         if name in ("angles", "lean"):
             return states[:, 2:3] / 0.21  # radians -> about [-1, 1] at the 12-degree end
         chunks = frames.split(512)
         if name == "encoder":
-            return torch.cat([self.tok.encoder_features(c).flatten(1) for c in chunks])
+            return torch.cat([self.tok.encoder_features(c) for c in chunks])  # (N, D, g, g)
         if name == "tokens":
-            tokens = torch.cat([self.tok.encode(c) for c in chunks])
-            return nn.functional.one_hot(tokens, self.tok.config.codebook_size).flatten(1).float()
+            return torch.cat([self.tok.latents(self.tok.encode(c)) for c in chunks])  # (N, D, g, g)
         raise ValueError(name)
 
     @staticmethod
@@ -120,10 +122,25 @@ class Inputs:
         return torch.cat([per_frame[earlier], per_frame], 1)
 
 
+def classifier(shape: tuple[int, ...]) -> nn.Module:
+    """An MLP for (F,) features; for (C, H, W) ones, stride-2 4x4 convolutions down to at
+    most 8x8, then two 3x3 convolutions (32, 16 channels) and the MLP."""
+    if len(shape) == 1:
+        return nn.Sequential(nn.Linear(shape[0], 128), nn.ReLU(), nn.Linear(128, 1))
+    channels, size = shape[0], shape[1]
+    layers: list[nn.Module] = []
+    while size > 8:
+        layers += [nn.Conv2d(channels, 16 if channels < 16 else 32, 4, stride=2, padding=1), nn.SiLU()]
+        channels, size = layers[-2].out_channels, size // 2
+    layers += [nn.Conv2d(channels, 32, 3, padding=1), nn.SiLU(), nn.Conv2d(32, 16, 3, padding=1), nn.SiLU(),
+               nn.Flatten(), nn.Linear(16 * size * size, 128), nn.ReLU(), nn.Linear(128, 1)]
+    return nn.Sequential(*layers)
+
+
 def train_classifier(x: torch.Tensor, y: torch.Tensor, seed: int, epochs: int = 30) -> nn.Module:
     torch.manual_seed(seed)
     mean, std = x.mean(0), x.std(0).clamp_min(1e-3)
-    net = nn.Sequential(nn.Linear(x.shape[1], 128), nn.ReLU(), nn.Linear(128, 1))
+    net = classifier(tuple(x.shape[1:]))
     model = nn.Sequential(_Standardize(mean, std), net)
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-2)
     for _ in range(epochs):
@@ -199,8 +216,8 @@ def main(argv: list[str] | None = None) -> dict:
             accuracy = float(((model(x[test]).squeeze(1) > 0).long() == labels[test]).float().mean())
         mean, std = play(model, inputs, name, size, args.test_episodes, args.seed, args.gap)
         out["inputs"][name] = {"accuracy": round(accuracy, 4), "return": mean, "return_std": round(std, 1)}
-        print(f"{name:8s} held-out accuracy {accuracy:.3f}; plays {mean:6.1f} +- {std:5.1f} "
-              f"({x.shape[1]} features, {time.time() - t0:.0f} s)", flush=True)
+        print(f"{name:11s} held-out accuracy {accuracy:.3f}; plays {mean:6.1f} +- {std:5.1f} "
+              f"(features {tuple(x.shape[1:])}, {time.time() - t0:.0f} s)", flush=True)
     print(json.dumps(out))
     return out
 
