@@ -2,16 +2,17 @@
 
     python benchmarks/pole_action_probe.py --config <run>/config.yaml \\
         --checkpoint <run>/checkpoints/last.ckpt
+    python benchmarks/pole_action_probe.py --tokenizer <file from vq_pole_study.py --save>
 
 CartPole needs the pole's angular velocity: pushing towards the lean alone lasts about
 42 steps, angle plus angular velocity balances for 500
 (``cartpole_state_policies.py``). From frames, the velocity is the difference between
-two consecutive frames. This probe asks whether the run's tokenizer keeps that
-difference, without the world model or the controller: it records ``--episodes``
-CartPole-v1 episodes played by the state solution ``push towards sign(angle + 0.5 *
-angular velocity)`` with ``--epsilon`` random actions, renders and resizes their frames
-as the run's env does, and trains one small classifier (an MLP, 128 hidden units) per
-input to predict the solution's action from two frames ``--gap`` steps apart (the
+two consecutive frames. This probe asks whether a run's image tokenizer (or one that
+``vq_pole_study.py --save`` wrote) keeps that difference, without the world model or the
+controller: it records ``--episodes`` CartPole-v1 episodes played by the state solution
+``push towards sign(angle + 0.5 * angular velocity)`` with ``--epsilon`` random
+actions, renders and resizes their frames as the pixel env does, and trains one small
+classifier per input to predict the solution's action from two frames ``--gap`` steps apart (the
 pole turns a fraction of a degree a step near upright, so the later frame alone, or
 two adjacent ones, hardly show the turn). Spatial inputs go through a small CNN (for
 the token grid: two 3x3 convolutions of 32 and 16 channels, as the controller's image
@@ -39,12 +40,13 @@ Prints a table, then as its LAST line one JSON object ``{"gap", "samples", "test
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 
 import numpy as np
 import torch
-from _probe import load_probed_run, probe_parser
+from _probe import load_probed_run
 from torch import nn
 
 
@@ -186,7 +188,11 @@ def play(model: nn.Module, inputs: Inputs, name: str, size: int, episodes: int, 
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = probe_parser(__doc__)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", help="a pixel CartPole run's config (its task file, or <run>/config.yaml)")
+    p.add_argument("--checkpoint", help="<run>/checkpoints/<file>.ckpt: probe that run's image tokenizer")
+    p.add_argument("--tokenizer", help="instead of a run: a tokenizer vq_pole_study.py --save wrote")
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=24, help="recorded episodes (3 of 4 train, 1 of 4 test)")
     p.add_argument("--epsilon", type=float, default=0.3, help="random actions while recording")
     p.add_argument("--test-episodes", type=int, default=20, help="episodes each classifier plays")
@@ -194,11 +200,21 @@ def main(argv: list[str] | None = None) -> dict:
     names = ["pixels", "cart-pixels", "encoder", "tokens", "angles", "lean"]
     p.add_argument("--inputs", nargs="+", default=names, choices=names)
     args, overrides = p.parse_known_args(argv)
-    agent, dm = load_probed_run("pole_action_probe", args, overrides)
-    image = agent.tokenizer.net.image
-    if image is None or dm.env_cfg.id != "CartPole-v1" or not dm.env_cfg.pixels:
-        raise SystemExit("pole_action_probe: the run must observe CartPole-v1's frames (data.env.pixels)")
-    image.eval()
+    if args.tokenizer:
+        if args.config or args.checkpoint:
+            raise SystemExit("pole_action_probe: give --tokenizer, or --config and --checkpoint, not both")
+        from vq_pole_study import load_tokenizer
+
+        torch.set_num_threads(1)
+        image = load_tokenizer(args.tokenizer)
+    else:
+        if not (args.config and args.checkpoint):
+            raise SystemExit("pole_action_probe: give --config and --checkpoint of a pixel run, or --tokenizer")
+        agent, dm = load_probed_run("pole_action_probe", args, overrides)
+        image = agent.tokenizer.net.image
+        if image is None or dm.env_cfg.id != "CartPole-v1" or not dm.env_cfg.pixels:
+            raise SystemExit("pole_action_probe: the run must observe CartPole-v1's frames (data.env.pixels)")
+        image.eval()
     size = image.config.image_size
     data = record(size, args.episodes, args.epsilon, args.seed)
     frames, states = torch.from_numpy(data["frames"]), torch.from_numpy(data["states"])

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -71,7 +72,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--pairs", type=int, default=1000, help="held-out frames for the consecutive-frame check")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--save", default=None,
+                   help="write the trained tokenizer here ({config, state_dict}; refuses to overwrite), "
+                        "for pole_action_probe.py --tokenizer")
     args = p.parse_args(argv)
+    if args.save and Path(args.save).exists():
+        raise SystemExit(f"vq_pole_study: {args.save} exists; name a new file for --save")
     from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig
 
     torch.set_num_threads(args.threads)
@@ -119,8 +125,32 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"consecutive frames ({c['pairs']} pairs): a token changes on {c['static_change']} of the patches whose "
           f"pixels are identical ({c['static_patches']} of all) and on {c['moving_change']} of the others; "
           f"{c['codes_per_position']} distinct tokens per grid position")
+    if args.save:
+        save_tokenizer(tok, args.save)
+        result["saved"] = args.save
+        print(f"tokenizer written to {args.save}")
     print(json.dumps(result))
     return result
+
+
+def save_tokenizer(tok, path: str) -> None:
+    """``{"config": the ImageTokenizerConfig's fields, "state_dict"}``, written atomically."""
+    import dataclasses
+
+    from simulus.atomic import atomic_write
+
+    with atomic_write(path, "wb") as f:
+        torch.save({"config": dataclasses.asdict(tok.config), "state_dict": tok.state_dict()}, f)
+
+
+def load_tokenizer(path: str):
+    """The image tokenizer :func:`save_tokenizer` wrote, in eval mode."""
+    from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig
+
+    saved = torch.load(path, map_location="cpu", weights_only=True)
+    tok = ImageTokenizer(ImageTokenizerConfig(**saved["config"]))
+    tok.load_state_dict(saved["state_dict"])
+    return tok.eval()
 
 
 if __name__ == "__main__":

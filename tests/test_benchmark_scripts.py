@@ -316,3 +316,25 @@ def test_pole_action_probe_cart_window_follows_the_cart():
     window = _script("pole_action_probe").cart_window(torch.from_numpy(np.stack(frames)), torch.tensor([-0.9, 0.9]))
     assert window.shape == (2, 28, 16)
     assert (window[0] < 200).sum() > 20 and (window[0] - window[1]).abs().max() < 40
+
+
+def test_vq_pole_study_saves_a_tokenizer_that_pole_action_probe_reads(tmp_path):
+    """vq_pole_study.py --save writes {config, state_dict} (and refuses to overwrite it);
+    pole_action_probe.py --tokenizer probes that tokenizer without a run."""
+    pytest.importorskip("pygame")
+    pytest.importorskip("cv2")
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    saved = tmp_path / "tok.pt"
+    study = [str(ROOT / "benchmarks" / "vq_pole_study.py"), "--frames", "64", "--updates", "2", "--batch", "8",
+             "--pairs", "16", "--degrees", "0", "8", "--cart-x", "0", "--save", str(saved)]
+    result = _last_json(study)
+    assert result["saved"] == str(saved) and saved.is_file()
+    before = saved.read_bytes()
+    again = subprocess.run([sys.executable, *study], capture_output=True, text=True, timeout=600,
+                           env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    assert again.returncode != 0 and "exists" in again.stderr and saved.read_bytes() == before
+    tok = _script("vq_pole_study").load_tokenizer(str(saved))
+    assert tok.config.codebook_size == 128 and not tok.training
+    probe = _last_json([str(ROOT / "benchmarks" / "pole_action_probe.py"), "--tokenizer", str(saved),
+                        "--episodes", "4", "--test-episodes", "1", "--inputs", "tokens"])
+    assert set(probe["inputs"]) == {"tokens"} and 8 <= probe["inputs"]["tokens"]["return"] <= 500
