@@ -498,9 +498,9 @@ class ImageTokenizer(ModalityTokenizer):
         assignments with that batch's counts, and move every entry whose mean is below
         ``config.restart_unused_codes`` onto one of the batch's encoder outputs (drawn
         with replacement, uniformly or, with ``restart_draw: error``, in proportion to
-        the output's squared distance to its nearest entry). Returns the restarted entries as a bool mask
-        ``(codebook_size,)``, or None when restarts are off or no training loss ran since
-        the last call. Reads no value back to the host (no device sync)."""
+        the output's squared distance to its nearest entry). Returns the restarted
+        entries as a bool mask ``(codebook_size,)``, or None when restarts are off or no
+        training loss ran since the last call. Reads no value back to the host (no device sync)."""
         pool, self._restart_pool = self._restart_pool, None
         cfg = self.config
         if cfg.restart_unused_codes <= 0 or pool is None:
