@@ -193,9 +193,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--checkpoint", help="<run>/checkpoints/<file>.ckpt: probe that run's image tokenizer")
     p.add_argument("--tokenizer", help="instead of a run: a tokenizer vq_pole_study.py --save wrote")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--episodes", type=int, default=24, help="recorded episodes (3 of 4 train, 1 of 4 test)")
+    p.add_argument("--episodes", type=int, default=32, help="recorded episodes (3 of 4 train, 1 of 4 test)")
     p.add_argument("--epsilon", type=float, default=0.3, help="random actions while recording")
-    p.add_argument("--test-episodes", type=int, default=20, help="episodes each classifier plays")
+    p.add_argument("--test-episodes", type=int, default=10, help="episodes each classifier plays")
     p.add_argument("--gap", type=int, default=4, help="steps between the two frames a classifier reads")
     names = ["pixels", "cart-pixels", "encoder", "tokens", "angles", "lean"]
     p.add_argument("--inputs", nargs="+", default=names, choices=names)
