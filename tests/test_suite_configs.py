@@ -76,7 +76,10 @@ def test_task_files_set_only_what_their_environment_dictates(task):
 def test_task_configs_parse_and_schedules_are_consistent(task):
     cli = SimulusCLI(args=["--config", str(SUITE / f"{task}.yaml")], run=False)
     cli.model.schedule.validate(cli.trainer.max_epochs)
-    assert cli.trainer.max_epochs == cli.model.schedule.collection_epochs  # the budget is collected, then it ends
+    # the budget is collected; the image task then trains on its frozen replay for a fifth more epochs,
+    # as configs/atari.yaml does (600 epochs, 500 collecting); the others end when collection does
+    ratio = 1.2 if task == "cartpole_pixels" else 1.0
+    assert cli.trainer.max_epochs == round(ratio * cli.model.schedule.collection_epochs)
     assert cli.model.world_model_cfg.retnet.d_model == 64  # the shared base
 
 

@@ -5,7 +5,10 @@
 #   simulus fit --config configs/suite/cartpole_pixels.yaml
 _base_: base.yaml
 trainer:
-  max_epochs: 125
+  # 125 epochs collect (50K env steps), 25 more train on the frozen replay: the paper's image
+  # benchmark does the same (configs/atari.yaml: 600 epochs, 500 collecting). Resuming finished
+  # runs this way raised the finals 42.8 -> 66.0 and 24.4 -> 68.3 (docs/learning_suite.md)
+  max_epochs: 150
   callbacks:
     - class_path: simulus.evaluation.callback.EvaluationCallback
       init_args: {every_n_epochs: 10, episodes: 8, final_episodes: 100, num_envs: 10, temperature: 0.5}
