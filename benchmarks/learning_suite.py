@@ -103,7 +103,10 @@ def row_of(task: Task, seed: int, root: Path) -> dict | None:
     return {"task": task.name, "seed": seed, "env_steps": int(result["env_steps"]) * scale,
             "final_mean_return": round(final, 3), "goal": task.goal, "met": final >= task.goal,
             "wall_s": float(wall.read_text()) if wall.exists() else round(float(result.get("wall_time_s", 0.0)), 1),
-            "curve": [[int(e["env_steps"]) * scale, round(float(e["mean_return"]), 3)] for e in result["eval_curve"]]}
+            "curve": [[int(e["env_steps"]) * scale, round(float(e["mean_return"]), 3)] for e in result["eval_curve"]],
+            # for the figure only (not printed): where each evaluation and the final one fall in epochs
+            "_eval_epochs": [int(e.get("epoch", 0)) for e in result["eval_curve"]],
+            "_max_epochs": (result.get("config") or {}).get("trainer", {}).get("max_epochs")}
 
 
 def found_seeds(root: Path, task: str) -> list[int]:
@@ -112,6 +115,28 @@ def found_seeds(root: Path, task: str) -> list[int]:
         return []
     return sorted(int(p.name.split("_", 1)[1]) for p in base.glob("seed_*")
                   if p.name.split("_", 1)[1].isdigit() and (p / "results.json").exists())
+
+
+def plot_points(row: dict) -> tuple[list[float], list[float], int]:
+    """A row's curve and final evaluation as plot coordinates, and how many evaluations came
+    after collection ended.
+
+    A task that trains on after its last collection (``trainer.max_epochs`` above
+    ``collection_epochs``, as the Atari config does) evaluates at the same env step count
+    several times. Every point is placed at its epoch times the env steps an epoch collects,
+    which is its env step count while collection runs and continues the axis after it; the
+    figure shades that stretch as "no new env steps".
+    """
+    xs = [float(p[0]) for p in row["curve"]]
+    ys = [float(p[1]) for p in row["curve"]] + [float(row["final_mean_return"])]
+    end = float(row["env_steps"])
+    epochs, last = row.get("_eval_epochs"), row.get("_max_epochs")
+    if not xs or not epochs or not last or not epochs[0]:
+        return xs + [end], ys, 0
+    per_epoch = xs[0] / epochs[0]
+    xs = [e * per_epoch if x >= end else x for x, e in zip(xs, epochs)]
+    extra = sum(x > end for x in xs)
+    return xs + [max(end, last * per_epoch)], ys, extra
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -126,14 +151,20 @@ def plot(rows: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.4), squeeze=False)
     for ax, name in zip(axes[0], names):
         task = TASKS[name]
+        after = 0  # evaluations made while training on after collection, at most across seeds
         for r in (r for r in rows if r["task"] == name):
-            xs = [p[0] for p in r["curve"]] + [r["env_steps"]]
-            ys = [p[1] for p in r["curve"]] + [r["final_mean_return"]]
+            xs, ys, extra = plot_points(r)
+            after = max(after, extra)
             (line,) = ax.plot(xs[:-1], ys[:-1], marker="o", ms=3, label=f"seed {r['seed']}")
             ax.scatter(xs[-1:], ys[-1:], marker="*", s=90, zorder=3, color=line.get_color(), clip_on=False)
+        if after:
+            end = max(r["env_steps"] for r in rows if r["task"] == name)
+            ax.axvspan(end, ax.get_xlim()[1], color="0.9", zorder=0)
+            ax.text(end, ax.get_ylim()[1], " training on,\n no new env steps", fontsize=6, va="top", ha="left")
         ax.axhline(task.goal, color="k", ls="--", lw=1, label=f"goal {task.goal:g}")
         ax.set_title(f"{name}\n({task.proves})", fontsize=9)
-        ax.set_xlabel("env steps")
+        ax.set_xlabel("env steps" + (" (shaded: epochs after collection, spaced as before)" if after else ""),
+                      fontsize=10 if not after else 7)
         ax.set_ylabel("mean eval return")
         ax.margins(x=0.04, y=0.08)
         ax.legend(fontsize=7)
@@ -198,7 +229,7 @@ def main() -> None:
     if all_rows:
         plot(all_rows, Path(args.png))
         print(f"curves: {args.png}")
-    print(json.dumps(rows))
+    print(json.dumps([{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]))
 
 
 if __name__ == "__main__":

@@ -62,6 +62,7 @@ def _script(name: str):
         sys.path.append(str(ROOT / "benchmarks"))
     spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up while the script runs
     spec.loader.exec_module(module)
     return module
 
@@ -338,3 +339,29 @@ def test_vq_pole_study_saves_a_tokenizer_that_pole_action_probe_reads(tmp_path):
     probe = _last_json([str(ROOT / "benchmarks" / "pole_action_probe.py"), "--tokenizer", str(saved),
                         "--episodes", "4", "--test-episodes", "1", "--inputs", "tokens"])
     assert set(probe["inputs"]) == {"tokens"} and 8 <= probe["inputs"]["tokens"]["return"] <= 500
+
+
+def test_learning_suite_places_evals_after_collection_by_epoch_and_prints_the_specified_json(tmp_path):
+    """An image task that trains on after collecting (as configs/atari.yaml) evaluates several
+    times at 50K env steps: the figure spreads those by epoch; the printed JSON keeps the issue's
+    fields only, with the curve's env steps as measured."""
+    suite = _script("learning_suite")
+    curve = [{"epoch": e, "env_steps": min(e, 125) * 400, "mean_return": float(e)} for e in (10, 120, 130, 150)]
+    run = tmp_path / "cartpole_pixels" / "seed_0"
+    run.mkdir(parents=True)
+    (run / "results.json").write_text(json.dumps({
+        "env_steps": 50_000, "final_mean_return": 210.0, "eval_curve": curve, "wall_time_s": 5.0,
+        "config": {"trainer": {"max_epochs": 150}}}))
+    row = suite.row_of(suite.TASKS["cartpole_pixels"], 0, tmp_path)
+    assert row["curve"] == [[4000, 10.0], [48000, 120.0], [50000, 130.0], [50000, 150.0]]
+    xs, ys, after = suite.plot_points(row)
+    assert xs == [4000, 48000, 52000, 60000, 60000] and ys[-1] == 210.0 and after == 2
+    # a task that stops when collection does: the final point sits at its last env step
+    row = {**row, "curve": row["curve"][:2], "_eval_epochs": [10, 120], "_max_epochs": 125}
+    assert suite.plot_points(row) == ([4000, 48000, 50000], [10.0, 120.0, 210.0], 0)
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "learning_suite.py"), "--collect", "--tasks",
+                          "cartpole_pixels", "--seeds", "0", "--root", str(tmp_path), "--png", str(tmp_path / "c.png")],
+                         capture_output=True, text=True, check=True)
+    rows = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(rows[0]) == {"task", "seed", "env_steps", "final_mean_return", "goal", "met", "wall_s", "curve"}
+    assert rows[0]["met"] and (tmp_path / "c.png").is_file()
