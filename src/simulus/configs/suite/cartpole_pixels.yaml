@@ -6,8 +6,10 @@
 _base_: base.yaml
 trainer:
   # 125 epochs collect (50K env steps), 25 more train on the frozen replay: the paper's image
-  # benchmark does the same (configs/atari.yaml: 600 epochs, 500 collecting). Resuming finished
-  # runs this way raised the finals 42.8 -> 66.0 and 24.4 -> 68.3 (docs/learning_suite.md)
+  # benchmark does the same (configs/atari.yaml: 600 epochs, 500 collecting). Finals at epoch 125
+  # -> 150: 136.8 -> 167.3, 51.4 -> 75.6, 118.9 -> 84.2 (patch-local base; frame-wide runs resumed
+  # this way: 42.8 -> 66.0, 24.4 -> 68.3): within how far a policy swings from epoch to epoch here
+  # (docs/learning_suite.md, "Training on after collection")
   max_epochs: 150
   callbacks:
     - class_path: simulus.evaluation.callback.EvaluationCallback
