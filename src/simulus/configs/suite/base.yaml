@@ -38,7 +38,7 @@ model:
     # tokens change between frames where the patch's pixels do not (128: 10%), which the
     # world model must then predict (benchmarks/vq_pole_study.py; docs/learning_suite.md, CartPole from pixels).
     # patch_local (not in the paper): each token encodes its own 16x16 patch alone, so a token
-    # changes only where its pixels do; pixel CartPole finals 136.8, 51.4 and 118.9 with it against
+    # changes only where its pixels do; pixel CartPole finals at epoch 125 136.8, 51.4 and 118.9 with it against
     # 46.4 and 46.2 with the paper's frame-wide encoder (3 and 2 seeds; docs/learning_suite.md).
     image: {base_channels: 16, channel_mult: [1, 2, 4, 4, 4], embed_dim: 64, codebook_size: 128,
             perceptual_weight: 0.0, restart_unused_codes: 1.0, patch_local: true}
