@@ -168,6 +168,40 @@ def test_termination_probe_survival_counts_terminations_inside_the_horizon():
     np.testing.assert_array_equal(probe.context_starts(buffer, 2, newer=True), [5, 7, 8, 9])
 
 
+def test_episode_ends_tells_a_fallen_pole_from_a_cart_off_the_track():
+    """CartPole's two ways to end: the pole past 12 degrees, the cart past 2.4 (or both); a
+    time limit is no termination; an env without CartPole's thresholds only 'terminated'."""
+    import math
+    from types import SimpleNamespace
+
+    ends = _script("episode_ends").end_cause
+    cart = SimpleNamespace(x_threshold=2.4, theta_threshold_radians=12 * 2 * math.pi / 360)
+    cart.state = (2.41, 0.1, math.radians(3.0), 0.0)
+    assert ends(cart, True, False) == ("position", 2.41, pytest.approx(3.0))
+    cart.state = (0.2, 0.0, math.radians(-12.5), -1.0)
+    assert ends(cart, True, False)[0] == "angle"
+    cart.state = (-2.5, 0.0, math.radians(13.0), 0.0)
+    assert ends(cart, True, False)[0] == "both"
+    cart.state = (0.0, 0.0, 0.0, 0.0)
+    assert ends(cart, False, True) == ("time limit", 0.0, 0.0)
+    assert ends(SimpleNamespace(), True, False) == ("terminated", None, None)
+
+
+def test_episode_ends_reads_a_runs_test_episodes(fit_tiny, tiny_config, tmp_path):
+    """benchmarks/episode_ends.py on a tiny CartPole run: one end per episode, in the order of
+    the returns, each CartPole termination by the angle or the position at the limits."""
+    fit_tiny("--trainer.callbacks", "[]", "--trainer.logger", "false")
+    result = _last_json([str(ROOT / "benchmarks" / "episode_ends.py"), "--config", tiny_config,
+                         "--checkpoint", str(tmp_path / "run" / "checkpoints" / "last.ckpt"),
+                         "--episodes", "5", "--num-envs", "2"])
+    assert result["episodes"] == 5 and len(result["returns"]) == len(result["ends"]) == len(result["x"]) == 5
+    assert sum(result["causes"].values()) == 5 and set(result["causes"]) <= {"angle", "position", "both", "time limit"}
+    assert result["mean_return"] == pytest.approx(sum(result["returns"]) / 5, abs=1e-3)
+    for cause, x, angle in zip(result["ends"], result["x"], result["angle_deg"]):
+        assert cause != "angle" or abs(angle) >= 12.0
+        assert cause != "position" or abs(x) >= 2.4
+
+
 def test_controller_only_trains_the_controller_alone_from_a_checkpoint(fit_tiny, tiny_config, tmp_path):
     """benchmarks/controller_only.py on a tiny CartPole run: a measurement before the first update
     and after every ``--every``, the run's optimiser state loaded, and nothing written to the run."""
