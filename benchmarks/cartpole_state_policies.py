@@ -31,8 +31,10 @@ import numpy as np
 
 Policy = Callable[[np.ndarray, np.ndarray, np.random.Generator], int]
 
-def evaluate(policy: Policy, episodes: int, seed: int) -> tuple[float, float]:
-    """Mean and standard deviation of the return over ``episodes`` seeded episodes."""
+def evaluate(policy: Policy, episodes: int, seed: int, repeat: int = 1) -> tuple[float, float]:
+    """Mean and standard deviation of the return over ``episodes`` seeded episodes; the policy
+    decides every ``repeat`` steps and its action is held in between (an action repeat: the
+    previous observation it sees is then ``repeat`` steps old)."""
     import gymnasium as gym
 
     env = gym.make("CartPole-v1")
@@ -44,9 +46,12 @@ def evaluate(policy: Policy, episodes: int, seed: int) -> tuple[float, float]:
         while not done:
             action = policy(obs, prev, rng)
             prev = obs
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
+            for _ in range(repeat):
+                obs, reward, terminated, truncated, _ = env.step(action)
+                total += float(reward)
+                done = terminated or truncated
+                if done:
+                    break
         returns.append(total)
     env.close()
     return float(np.mean(returns)), float(np.std(returns))
@@ -77,6 +82,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--degrees", type=float, nargs="+", default=[0.5, 1.0, 2.0, 3.0, 4.0, 6.0])
+    p.add_argument("--action-repeat", type=int, default=1,
+                   help="env steps an action is held for (default 1; DMC's protocol: 2, Atari's frame skip: 4)")
     args = p.parse_args()
 
     exact: dict[str, Policy] = {
@@ -87,18 +94,18 @@ def main() -> None:
     }
     policies = {}
     for name, policy in exact.items():
-        policies[name] = evaluate(policy, args.episodes, args.seed)
+        policies[name] = evaluate(policy, args.episodes, args.seed, args.action_repeat)
         print(f"{name:40s} {policies[name][0]:6.1f} +- {policies[name][1]:5.1f}", flush=True)
 
     rows = []
     print(f"\n{'rounding step':>14s} {'angle only':>11s} {'angle + difference':>19s}")
     for degrees in args.degrees:
         step = math.radians(degrees)
-        alone = evaluate(angle_only(step), args.episodes, args.seed)[0]
-        moved = evaluate(angle_and_difference(step), args.episodes, args.seed)[0]
+        alone = evaluate(angle_only(step), args.episodes, args.seed, args.action_repeat)[0]
+        moved = evaluate(angle_and_difference(step), args.episodes, args.seed, args.action_repeat)[0]
         rows.append({"degrees": degrees, "angle_only": alone, "angle_and_difference": moved})
         print(f"{degrees:13.1f}° {alone:11.1f} {moved:19.1f}", flush=True)
-    print(json.dumps({"episodes": args.episodes, "policies": policies, "rounded": rows}))
+    print(json.dumps({"episodes": args.episodes, "action_repeat": args.action_repeat, "policies": policies, "rounded": rows}))
 
 
 if __name__ == "__main__":
