@@ -12,7 +12,9 @@ modality. ``t`` counts rollout steps: step ``t`` feeds ``(o_t, a_t)`` and predic
   recent policies), and the share of starts whose episode survives the ``--horizon``
   steps that follow (all starts: the ones imagination is drawn from; newer half).
 - **stored actions**: ``--segments`` starts drawn as the controller's are (at least
-  ``context - 1`` earlier steps in their episode; ``--newer``: from the newer half only);
+  ``context - 1`` earlier steps in their episode; ``--newer``: from the newer half only;
+  ``--where FEATURE LOW HIGH``: only where a vector observation's feature lies in a range,
+  e.g. the rare states just before a failure);
   the world model primed with the ``context`` real blocks ending at the start rolls out
   ``horizon`` steps under the stored actions (**open loop**: its own predicted
   observations after the context), and predicts the same real blocks with every earlier
@@ -35,7 +37,8 @@ modality. ``t`` counts rollout steps: step ``t`` feeds ``(o_t, a_t)`` and predic
 Prints readable lines, then as the LAST line one JSON object: ``context``, ``horizon``,
 ``replay`` {``steps``, ``terminal_steps``, ``rate``, ``rate_newer``, ``survival``,
 ``survival_newer``}, ``stored_actions`` {``segments``, ``count``, ``rate``, ``p_open``,
-``p_teacher``, ``token_agreement`` {modality: per step}} (lists: one value per step),
+``p_teacher``, ``token_agreement`` {modality: per step}, ``where``, ``pool`` (the starts
+matching it), ``survival`` (the chosen starts' stored survival)} (lists: one value per step),
 ``imagination`` {``rollouts``, and per actor (``policy``, ``random``, ``held <action>``):
 ``p``, ``p_alive``, ``survival``}.
 
@@ -60,6 +63,27 @@ def context_starts(buffer, context: int, newer: bool) -> np.ndarray:
     imagination may start; ``newer``: the replay's newer half only)."""
     starts = buffer.steps_with_history(context - 1)
     return starts[starts >= len(buffer) // 2] if newer else starts
+
+
+def select_where(buffer, starts: np.ndarray, where: list) -> np.ndarray:
+    """The ``starts`` whose vector observation has feature ``f`` in ``[low, high)`` for every
+    ``(f, low, high)`` of ``where`` (strings, as argparse gives them, or numbers)."""
+    if not where:
+        return starts
+    if "obs/vector" not in buffer.data:
+        raise SystemExit("termination_probe: --where selects on the vector observation's features; this run has "
+                         f"no vector observation (its observations: {sorted(k[4:] for k in buffer.data if k.startswith('obs/'))})")
+    vector = buffer.data["obs/vector"]
+    keep = np.ones(starts.size, dtype=bool)
+    for feature, low, high in where:
+        f = int(feature)
+        if not 0 <= f < vector.shape[-1]:
+            raise SystemExit(f"termination_probe: --where feature {f} is out of range: the vector has {vector.shape[-1]} features")
+        values = np.asarray(vector[starts, f], dtype=np.float64)
+        keep &= (values >= float(low)) & (values < float(high))
+    if not keep.any():
+        raise SystemExit(f"termination_probe: no stored start matches --where {where}")
+    return starts[keep]
 
 
 def survival(buffer, starts: np.ndarray, horizon: int) -> float:
@@ -172,6 +196,10 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--segments", type=int, default=256, help="starts probed, and imagined rollouts (default 256)")
     p.add_argument("--horizon", type=int, default=None, help="rollout steps (default: the run's imagination horizon)")
     p.add_argument("--newer", action="store_true", help="draw the stored-action starts from the replay's newer half")
+    p.add_argument("--where", nargs=3, action="append", metavar=("FEATURE", "LOW", "HIGH"), default=[],
+                   help="draw the stored-action starts only where the vector observation's FEATURE (an index) lies in "
+                        "[LOW, HIGH); repeat to require several (e.g. CartPole's cart near the right end, moving "
+                        "outward: --where 0 2.0 2.4 --where 1 0 inf)")
     args, overrides = p.parse_known_args(argv)  # the rest: the run's config overrides, e.g. --model.x 1
     agent, dm = load_probed_run("termination_probe", args, overrides)
     torch.manual_seed(args.seed)
@@ -193,15 +221,20 @@ def main(argv: list[str] | None = None) -> dict:
                      "survival": round(survival(buffer, every, horizon), 5),
                      "survival_newer": round(survival(buffer, newer, horizon), 5)}
     pool = newer if args.newer and newer.size else every
+    pool = select_where(buffer, pool, args.where)
     starts = np.sort(rng.choice(pool, min(args.segments, pool.size), replace=False))
     out["stored_actions"] = stored_actions(agent, buffer, starts, context, horizon)
+    out["stored_actions"].update(where=[[int(f), float(lo), float(hi)] for f, lo, hi in args.where],
+                                 pool=int(pool.size), survival=round(survival(buffer, starts, horizon), 5))
     out["imagination"] = imagination(agent, dm, args.segments)
 
     r, s, im = out["replay"], out["stored_actions"], out["imagination"]
     print(f"replay: {r['steps']} steps, {r['terminal_steps']} terminal; termination rate {r['rate']:.4f} "
           f"(newer half {r['rate_newer']:.4f}); a start survives {horizon} steps: {r['survival']:.3f} "
           f"(newer half {r['survival_newer']:.3f})")
-    print(f"stored actions ({s['segments']} starts{', newer half' if args.newer else ''}; context {context}), per step t:")
+    chosen = f", of {s['pool']} where {args.where}" if args.where else ""
+    print(f"stored actions ({s['segments']} starts{', newer half' if args.newer else ''}{chosen}; context {context}; "
+          f"stored {horizon}-step survival {s['survival']:.3f}), per step t:")
     print(f"  stored termination rate:  {fmt(s['rate'])}")
     print(f"  p(d_t) teacher forced:    {fmt(s['p_teacher'])}")
     print(f"  p(d_t) open loop:         {fmt(s['p_open'])}")

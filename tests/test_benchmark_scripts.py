@@ -202,6 +202,32 @@ def test_episode_ends_reads_a_runs_test_episodes(fit_tiny, tiny_config, tmp_path
         assert cause != "position" or abs(x) >= 2.4
 
 
+def test_termination_probe_where_keeps_the_starts_whose_feature_lies_in_the_range():
+    """--where FEATURE LOW HIGH (repeatable, all must hold) selects stored-action starts by the
+    vector observation; a range nothing falls in, a bad feature or no vector is an error."""
+    import numpy as np
+
+    probe = _script("termination_probe")
+
+    from simulus.data.buffer import ReplayBuffer
+    from simulus.spec import ActionSpec, ModalitySpec, ObsSpec
+
+    buffer = ReplayBuffer(ObsSpec((ModalitySpec("vector", (2,)),)), ActionSpec("discrete", 2), capacity=6)
+    for t in range(6):
+        buffer.add({"vector": np.array([t * 0.5, (-1.0) ** t], np.float32)}, 0, 0.0, False, False)
+    starts = np.arange(6)
+    np.testing.assert_array_equal(probe.select_where(buffer, starts, []), starts)
+    np.testing.assert_array_equal(probe.select_where(buffer, starts, [["0", "1.0", "2.5"]]), [2, 3, 4])
+    np.testing.assert_array_equal(probe.select_where(buffer, starts, [["0", "1.0", "2.5"], ["1", "0", "inf"]]), [2, 4])
+    with pytest.raises(SystemExit, match="no stored start matches"):
+        probe.select_where(buffer, starts, [["0", "5", "6"]])
+    with pytest.raises(SystemExit, match="out of range"):
+        probe.select_where(buffer, starts, [["2", "0", "1"]])
+    grid = ReplayBuffer(ObsSpec((ModalitySpec("grid", (2, 2), (3, 2)),)), ActionSpec("discrete", 2), capacity=2)
+    with pytest.raises(SystemExit, match="no vector observation"):
+        probe.select_where(grid, starts[:1], [["0", "0", "1"]])
+
+
 def test_controller_only_trains_the_controller_alone_from_a_checkpoint(fit_tiny, tiny_config, tmp_path):
     """benchmarks/controller_only.py on a tiny CartPole run: a measurement before the first update
     and after every ``--every``, the run's optimiser state loaded, and nothing written to the run."""
