@@ -16,7 +16,7 @@ rounding step, the rounded angle alone (a coin flip where it rounds to 0), and t
 rounded angle with a memory of the previous step's: push the way the rounded angle
 moved if it moved, else towards the lean (the velocity that telling one frame from
 the next can give). Prints a table, then as its LAST line one JSON object
-``{"episodes", "policies": {name: [mean, std]}, "rounded": [{"degrees",
+``{"episodes", "action_repeat", "policies": {name: [mean, std]}, "rounded": [{"degrees",
 "angle_only", "angle_and_difference"}]}``.
 """
 
@@ -85,6 +85,8 @@ def main() -> None:
     p.add_argument("--action-repeat", type=int, default=1,
                    help="env steps an action is held for (default 1; DMC's protocol: 2, Atari's frame skip: 4)")
     args = p.parse_args()
+    if args.action_repeat < 1:
+        p.error(f"--action-repeat must be >= 1, got {args.action_repeat}")
 
     exact: dict[str, Policy] = {
         "random": lambda o, q, rng: int(rng.integers(2)),
