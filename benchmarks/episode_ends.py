@@ -39,13 +39,14 @@ def end_cause(unwrapped, terminated: bool, truncated: bool) -> tuple[str, float 
     cartpole = all(hasattr(unwrapped, a) for a in ("x_threshold", "theta_threshold_radians", "state"))
     if cartpole:
         state = np.asarray(unwrapped.state, dtype=np.float64)
-        x, angle = float(state[0]), float(math.degrees(state[2]))
-    if not terminated:
+        x, theta = float(state[0]), float(state[2])
+        angle = math.degrees(theta)
+    if not terminated:  # "open": called on a step that ended nothing
         return "time limit" if truncated else "open", x, angle
     if not cartpole:
         return "terminated", x, angle
     off_track = abs(x) > unwrapped.x_threshold
-    fallen = abs(math.radians(angle)) > unwrapped.theta_threshold_radians
+    fallen = abs(theta) > unwrapped.theta_threshold_radians  # the env's own test, in radians
     return ("both" if off_track and fallen else "position" if off_track else "angle" if fallen else "terminated"), x, angle
 
 
