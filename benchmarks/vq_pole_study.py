@@ -5,6 +5,7 @@
     python benchmarks/vq_pole_study.py --codebook-size 64 --restart 0     # the base before that
     python benchmarks/vq_pole_study.py --channel-mult 1 2 4 4 --restart 0 # 8x8 tokens
     python benchmarks/vq_pole_study.py --patch-local                      # each patch encoded alone
+    python benchmarks/vq_pole_study.py --patch-local --foreground-weight 10  # the pole's pixels weigh more
 
 Collects ``--frames`` random-policy CartPole-v1 frames through the project's pixel wrapper
 (64x64 RGB), trains an image tokenizer of the learning suite's shape on them for
@@ -64,6 +65,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--restart-draw", choices=["uniform", "error"], default="uniform",
                    help="restart_draw: where restarted entries land (error: where the codebook fits worst)")
     p.add_argument("--patch-local", action="store_true", help="patch_local: encode each token's patch alone")
+    p.add_argument("--foreground-weight", type=float, default=0.0,
+                   help="foreground_weight: weigh the reconstruction error of pixels away from the batch's median frame")
     p.add_argument("--frames", type=int, default=8000)
     p.add_argument("--updates", type=int, default=1000)
     p.add_argument("--batch", type=int, default=64)
@@ -86,7 +89,7 @@ def main(argv: list[str] | None = None) -> dict:
     tok = ImageTokenizer(ImageTokenizerConfig(base_channels=16, channel_mult=args.channel_mult, embed_dim=64,
                                               codebook_size=args.codebook_size, perceptual_weight=0.0,
                                               restart_unused_codes=args.restart, restart_draw=args.restart_draw,
-                                              patch_local=args.patch_local))
+                                              patch_local=args.patch_local, foreground_weight=args.foreground_weight))
     opt = torch.optim.AdamW(tok.trainable_parameters(), lr=3e-4, weight_decay=0.01)
     t0, logs = time.perf_counter(), {}
     for i in range(args.updates):
@@ -102,7 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
                   f"usage {logs['codebook_usage']:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True)
     tok.eval()
     result: dict = {"channel_mult": args.channel_mult, "codebook_size": args.codebook_size, "restart": args.restart, "restart_draw": args.restart_draw,
-                    "patch_local": args.patch_local,
+                    "patch_local": args.patch_local, "foreground_weight": args.foreground_weight,
                     "updates": args.updates, "recon": logs.get("recon"), "perplexity": logs.get("codebook_perplexity"),
                     "usage": logs.get("codebook_usage"), "sweeps": {}}
     degrees = args.degrees

@@ -538,3 +538,46 @@ def test_patch_local_features_equal_encoding_each_patch_alone():
     tokens = model.encode(x)
     out = model(x)
     assert torch.equal(out.tokens, tokens) and out.reconstruction.shape == (2, 3, 64, 64)
+
+
+# ---------------------------------------------------------------------- foreground-weighted reconstruction (not in SPEC 2)
+def test_foreground_weight_is_off_by_default_and_then_the_loss_is_the_papers():
+    model = _small()
+    assert model.config.foreground_weight == 0.0
+    x = _square_frames(4)
+    torch.manual_seed(0)
+    plain = model.loss(x)
+    weighted = _small(foreground_weight=0.0)
+    weighted.load_state_dict(model.state_dict())
+    torch.manual_seed(0)
+    again = weighted.loss(x)
+    assert torch.equal(plain.loss, again.loss)
+    out = model(x)
+    expected = (F.mse_loss(out.reconstruction.float(), out.inputs) + F.mse_loss(out.z_q, out.z)
+                + F.mse_loss(out.z, out.z_q))
+    assert torch.allclose(plain.loss, expected)
+
+
+def test_foreground_weight_weighs_the_pixels_that_differ_from_the_batch_median():
+    """The same squared error costs more on a pixel of a frame's small square (away from the
+    batch's median, the white background) than on a background pixel; the weighted mean
+    divides by the mean weight, so a uniform error costs what plain MSE charges."""
+    model = _small(foreground_weight=10.0)
+    target = _square_frames(4).float().div(255).mul(2).sub(1).permute(0, 3, 1, 2)  # (N, C, H, W) in [-1, 1]
+    square = (target[0] < 0.99).any(0)  # frame 0's square
+    r, c = [int(i[0]) for i in torch.nonzero(square, as_tuple=True)]
+    on_square, on_background = target.clone(), target.clone()
+    on_square[0, :, r, c] += 0.5
+    on_background[0, :, 63 if r < 32 else 0, 63 if c < 32 else 0] += 0.5
+    assert model._foreground_mse(on_square, target) > 10 * model._foreground_mse(on_background, target)
+    uniform = target + 0.1
+    assert torch.allclose(model._foreground_mse(uniform, target), F.mse_loss(uniform, target))
+    # the logged recon stays the plain MSE
+    x = _square_frames(4)
+    out = model(x)
+    assert torch.allclose(model.loss(x).logs["recon"], F.mse_loss(out.reconstruction.float(), out.inputs))
+
+
+def test_foreground_weight_is_checked():
+    with pytest.raises(ValueError, match="foreground_weight"):
+        ImageTokenizerConfig(perceptual_weight=0.0, foreground_weight=-1.0)

@@ -12,7 +12,8 @@ A 64x64 RGB frame becomes 8x8 = 64 discrete tokens from a 512-entry codebook:
   512->256->128->64; GroupNorm, SiLU, conv3x3 64->3.
 * Loss: MSE(x, x_hat) + codebook + commitment_weight * commitment
   + perceptual_weight * LPIPS(x, x_hat), everything on images scaled to [-1, 1].
-* Optional (not in the paper; off by default): codebook-entry restarts
+* Optional (not in the paper; off by default): a reconstruction loss weighted towards
+  the pixels that differ from the batch's median frame (``foreground_weight``), and codebook-entry restarts
   (``restart_unused_codes``, :meth:`ImageTokenizer.restart_unused_codes`). A plain
   VQ-VAE lets most entries die: the suite's CartPole frames use 15-30 of 512 entries,
   and a pole tilted by 0..16 degrees then gets one and the same 16 tokens.
@@ -102,6 +103,14 @@ class ImageTokenizerConfig:
     put nearly every restarted entry on that background, where it dies again."""
     usage_decay: float = 0.99
     """Decay of the per-entry running mean of assignments that ``restart_unused_codes`` reads."""
+    foreground_weight: float = 0.0
+    """Weights the reconstruction error of pixels that stand out from the batch's
+    background, not in the paper (0, the default: the paper's plain MSE). Each pixel's
+    squared error is weighted by ``1 + foreground_weight * d``, where ``d`` is the pixel's
+    mean absolute difference over the colour channels (in ``[-1, 1]`` units, so at most 2)
+    from the batch's per-pixel median frame, and the weighted mean is divided by the mean
+    weight. A static background gets weight 1 and small moving objects (CartPole's pole:
+    0.5% of a 64x64 frame) many times more. The logged ``recon`` stays the plain MSE."""
     patch_local: bool = False
     """Encode each token's patch alone, not in the paper (False, the default: the paper's
     encoder, whose receptive field spans the frame). True cuts the frame into the latent
@@ -129,6 +138,8 @@ class ImageTokenizerConfig:
             raise ValueError(f"restart_unused_codes must be >= 0 (0 disables restarts), got {self.restart_unused_codes}")
         if self.restart_draw not in ("uniform", "error"):
             raise ValueError(f"restart_draw must be 'uniform' or 'error', got {self.restart_draw!r}")
+        if not self.foreground_weight >= 0:
+            raise ValueError(f"foreground_weight must be >= 0 (0: the paper's plain MSE), got {self.foreground_weight}")
         if not 0.0 < self.usage_decay < 1.0:
             raise ValueError(f"usage_decay must lie in (0, 1), got {self.usage_decay}")
         if self.perceptual_weight > 0 and self.in_channels != 3:
@@ -465,7 +476,8 @@ class ImageTokenizer(ModalityTokenizer):
         recon_loss = F.mse_loss(recon, target)
         codebook_loss = F.mse_loss(out.z_q, z.detach())
         commitment_loss = F.mse_loss(z, out.z_q.detach())
-        loss = recon_loss + codebook_loss + cfg.commitment_weight * commitment_loss
+        recon_term = recon_loss if cfg.foreground_weight == 0 else self._foreground_mse(recon, target)
+        loss = recon_term + codebook_loss + cfg.commitment_weight * commitment_loss
         if self.perceptual is not None:
             perceptual_loss = self.perceptual(target, out.reconstruction).mean()
             loss = loss + cfg.perceptual_weight * perceptual_loss
@@ -491,6 +503,14 @@ class ImageTokenizer(ModalityTokenizer):
                 "codebook_perplexity": entropy.exp(),
             }
         return StepOutput(loss=loss, logs=logs)
+
+    def _foreground_mse(self, recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The squared error of ``(N, C, H, W)`` frames weighted towards the pixels that
+        differ from the batch's per-pixel median (``config.foreground_weight``)."""
+        with torch.no_grad():
+            background = target.median(dim=0, keepdim=True).values
+            weight = 1.0 + self.config.foreground_weight * (target - background).abs().mean(1, keepdim=True)
+        return ((recon - target).pow(2) * weight).mean() / weight.mean()
 
     @torch.no_grad()
     def restart_unused_codes(self) -> torch.Tensor | None:
