@@ -103,7 +103,7 @@ def main() -> None:
         phase_step(agent, dm, phase, batch, optimizers)  # warm-up
         times = [phase_step(agent, dm, phase, batch, optimizers) for _ in range(args.steps)]
         per_step[phase] = sum(times) / len(times) * cfg.batch_size / batch
-        steps_per_run[phase] = sum(cfg.steps for e in range(max_epochs) if e + 1 > cfg.start_after)
+        steps_per_run[phase] = sum(cfg.steps for n in range(1, max_epochs + 1) if cfg.runs_in(n))  # start_after, stop_after
         print(f"  {phase:12s} {per_step[phase]:8.2f} s/step (batch {cfg.batch_size}, timed at {batch}), "
               f"{steps_per_run[phase]:,} steps per run", flush=True)
 
