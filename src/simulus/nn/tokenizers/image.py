@@ -110,7 +110,9 @@ class ImageTokenizerConfig:
     mean absolute difference over the colour channels (in ``[-1, 1]`` units, so at most 2)
     from the batch's per-pixel median frame, and the weighted mean is divided by the mean
     weight. A static background gets weight 1 and small moving objects (CartPole's pole:
-    0.5% of a 64x64 frame) many times more. The logged ``recon`` stays the plain MSE."""
+    0.5% of a 64x64 frame) many times more. The logged ``recon`` stays the plain MSE.
+    On pixel CartPole (weight 10, two seeds) it did not raise the final returns
+    (docs/learning_suite.md, CartPole from pixels)."""
     patch_local: bool = False
     """Encode each token's patch alone, not in the paper (False, the default: the paper's
     encoder, whose receptive field spans the frame). True cuts the frame into the latent
