@@ -563,7 +563,7 @@ def test_foreground_weight_weighs_the_pixels_that_differ_from_the_batch_median()
     batch's median, the white background) than on a background pixel; the weighted mean
     divides by the mean weight, so a uniform error costs what plain MSE charges."""
     model = _small(foreground_weight=10.0)
-    target = _square_frames(4).float().div(255).mul(2).sub(1).permute(0, 3, 1, 2)  # (N, C, H, W) in [-1, 1]
+    target, _ = model._preprocess(_square_frames(4))  # (N, C, H, W) in [-1, 1], as loss() sees frames
     square = (target[0] < 0.99).any(0)  # frame 0's square
     r, c = [int(i[0]) for i in torch.nonzero(square, as_tuple=True)]
     on_square, on_background = target.clone(), target.clone()
