@@ -28,6 +28,7 @@ import json
 import os
 import subprocess
 import sys
+import textwrap
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -162,7 +163,8 @@ def plot(rows: list[dict], path: Path) -> None:
             ax.axvspan(end, ax.get_xlim()[1], color="0.9", zorder=0)
             ax.text(end, ax.get_ylim()[1], " training on,\n no new env steps", fontsize=6, va="top", ha="left")
         ax.axhline(task.goal, color="k", ls="--", lw=1, label=f"goal {task.goal:g}")
-        ax.set_title(f"{name}\n({task.proves})", fontsize=9)
+        # wrapped to the panel's width: a one-task figure otherwise cuts the description off
+        ax.set_title(name + "\n" + "\n".join(textwrap.wrap(f"({task.proves})", 48)), fontsize=9)
         ax.set_xlabel("env steps" + (" (shaded: epochs after collection, spaced as before)" if after else ""),
                       fontsize=10 if not after else 7)
         ax.set_ylabel("mean eval return")

@@ -30,7 +30,8 @@ model:
     controller: {steps: 40, batch_size: 64, start_after: 2}
   tokenizer:
     # a small VQ-VAE for 64x64 frames: 4 downsamplings -> 4x4 = 16 tokens (the paper's 8x8 =
-    # 64 tokens make a CPU world-model step ~3x dearer) of 128 codes; embed_dim = the WM
+    # 64 tokens make a CPU world-model step ~3x dearer, and pixel CartPole's seed 0 ended at 10.9
+    # with them, below random: docs/learning_suite.md) of 128 codes; embed_dim = the WM
     # d_model (the codebook vectors are the WM image-token embeddings). Entries chosen less
     # than once a batch are restarted (not in the paper): without restarts 15-30 entries stay
     # alive and a CartPole pole tilted 0..16 degrees gets one and the same tokens. 128, not
