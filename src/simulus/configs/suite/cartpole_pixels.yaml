@@ -1,7 +1,8 @@
 # Learning suite: CartPole-v1 from 64x64 RGB renders: the image path end to end
 # (VQ-VAE training, cached image tokens, the world model on image tokens, the
 # controller on codebook latents). Goal: final 100-episode mean >= 200 within 50K
-# env steps. Needs pygame and opencv: pip install 'simulus[pixels]'.
+# env steps; not met on this 2-core machine (best final 167.3 over twelve configurations,
+# docs/learning_suite.md). Needs pygame and opencv: pip install 'simulus[pixels]'.
 #   simulus fit --config configs/suite/cartpole_pixels.yaml
 _base_: base.yaml
 trainer:
