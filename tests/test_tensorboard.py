@@ -30,7 +30,7 @@ def test_fit_writes_scalars_against_env_steps_with_rates_times_lrs_and_grad_norm
     for phase in ("collect", "world_model", "controller"):
         assert all(v > 0 for _, v in scalars[f"time/{phase}_s"]), phase
     for tag in ("perf/collect_steps_per_s", "perf/world_model_updates_per_s", "perf/controller_updates_per_s",
-                "perf/env_steps_per_s", "time/epoch_s", "time/other_s"):
+                "perf/env_steps_per_s", "time/epoch_s", "time/other_s", "time/eval_s", "time/checkpoint_s"):
         assert [s for s, _ in scalars[tag]] == [40, 80] and all(v > 0 for _, v in scalars[tag]), tag
     # the rates are what the times say: 40 env steps, 2 updates per phase and epoch
     for (_, steps_per_s), (_, seconds) in zip(scalars["perf/collect_steps_per_s"], scalars["time/collect_s"]):
@@ -38,7 +38,8 @@ def test_fit_writes_scalars_against_env_steps_with_rates_times_lrs_and_grad_norm
     for (_, updates_per_s), (_, seconds) in zip(scalars["perf/world_model_updates_per_s"], scalars["time/world_model_s"]):
         assert updates_per_s == pytest.approx(2 / seconds, rel=1e-4)
     for (_, epoch), *parts in zip(scalars["time/epoch_s"], scalars["time/other_s"], scalars["time/collect_s"],
-                                  scalars["time/world_model_s"], scalars["time/controller_s"]):
+                                  scalars["time/world_model_s"], scalars["time/controller_s"], scalars["time/eval_s"],
+                                  scalars["time/checkpoint_s"]):
         assert sum(v for _, v in parts) == pytest.approx(epoch, rel=1e-4)
     assert scalars["world_model/lr"] == [(40, pytest.approx(2e-4)), (80, pytest.approx(2e-4))]
     assert scalars["controller/lr"] == [(40, pytest.approx(2e-4)), (80, pytest.approx(2e-4))]
@@ -140,3 +141,29 @@ def test_logger_x_axis_staging_and_hp_metric(tmp_path):
     assert [s for _, _, s in bare.experiment.scalars] == [5, 80, 80, 80]
     with pytest.raises(ValueError, match="step_axis must be one of env_steps, lightning"):
         _logger(tmp_path / "x", step_axis="optimizer")
+
+
+def test_collection_time_lands_in_collect_evaluation_and_checkpoint_in_their_own(tmp_path):
+    """A training env that sleeps 20 ms a step: each epoch's 40 collected steps (0.8 s of
+    sleep, plus policy inference and replay writes) must show in ``time/collect_s``, not in
+    another phase or in ``time/other_s``; the periodic evaluation's env steps in
+    ``time/eval_s``; the epoch checkpoint in ``time/checkpoint_s``."""
+    from helpers import slow_env
+
+    delay = 0.02
+    env_id = slow_env.register(delay)
+    fit_into(tmp_path, "--data.env.id", env_id)
+    scalars = _scalars(tmp_path)
+    slept = 40 * delay  # the epoch's env steps; a reset costs one more delay when an episode ends
+    for (_, collect), (_, epoch), (_, wm), (_, ctrl), (_, other) in zip(
+            scalars["time/collect_s"], scalars["time/epoch_s"], scalars["time/world_model_s"],
+            scalars["time/controller_s"], scalars["time/other_s"]):
+        assert slept <= collect <= 1.1 * slept + 5 * delay, (collect, slept)  # within 10%, plus resets
+        assert wm < slept and ctrl < slept and other < slept, (wm, ctrl, other)
+    # the periodic evaluation (2 episodes a 50-step cap) steps the slow env too: at least its resets
+    assert all(v >= 2 * delay for _, v in scalars["time/eval_s"])
+    assert all(v > 0 for _, v in scalars["time/checkpoint_s"])
+    for (_, epoch), *parts in zip(scalars["time/epoch_s"], *(scalars[f"time/{k}_s"] for k in
+                                  ("collect", "world_model", "controller", "eval", "checkpoint", "other"))):
+        assert sum(v for _, v in parts) == pytest.approx(epoch, rel=1e-4)
+    assert [v >= 3 * delay for _, v in scalars["time/final_eval_s"]] == [True]

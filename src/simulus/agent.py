@@ -265,7 +265,7 @@ class SimulusAgent(pl.LightningModule):
         one phase's loss, optimiser step and after-step hook."""
         phase = PHASES[batch["phase"]]
         self.current_phase = phase.name
-        if batch_idx == 0 or getattr(self, "_phase_timer", None) is None:  # a new epoch: its phase times start at 0
+        if getattr(self, "_phase_timer", None) is None:  # a step run without Lightning's epoch hooks
             self._phase_timer = PhaseTimer()
         if phase.module is None:  # collect: the DataModule has just run it
             self._log_collection(batch)
@@ -348,6 +348,11 @@ class SimulusAgent(pl.LightningModule):
             metrics = self._phase_timer.metrics()
             for lg in staged:
                 lg.stage(metrics)
+
+    def on_train_epoch_start(self) -> None:
+        """A new epoch: its phase times start at 0, before Lightning draws its first batch
+        (the collection, which the DataModule runs as that batch is drawn)."""
+        self._phase_timer = PhaseTimer()
 
     def on_train_epoch_end(self) -> None:
         self.current_phase = "done"

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 
 from .atomic import TMP_MARK, atomic_write, fsync_dir
+from .logger import stage_time
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
@@ -176,5 +178,7 @@ class RunCheckpoint(ModelCheckpoint):
                 or self._saved_epoch == (trainer.current_epoch, trainer.global_step))
 
     def _save_checkpoint(self, trainer, filepath: str) -> None:
+        started = time.perf_counter()
         super()._save_checkpoint(trainer, filepath)
         self._saved_epoch = (trainer.current_epoch, trainer.global_step)
+        stage_time(trainer, "checkpoint", time.perf_counter() - started)

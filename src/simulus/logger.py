@@ -10,9 +10,10 @@
   restores Lightning's axis. Epochs after the collection budget (a frozen buffer) all lie
   at the final env-step count.
 - **throughput**: the agent stages its per-phase wall times (:class:`PhaseTimer`) and
-  the logger writes them with the epoch's metrics, together with the epoch's wall
-  time, the time outside the phases (evaluation, checkpoints, callbacks) and the env
-  steps per second of wall time, everything included. They never pass through
+  the logger writes them with the epoch's metrics, together with the evaluation's,
+  the checkpoint's and the videos' wall times (``time/eval_s``, ``time/checkpoint_s``,
+  ``time/video_s``: :func:`stage_time`), the epoch's wall time, the time outside all of
+  them (``time/other_s``) and the env steps per second of wall time, everything included. They never pass through
   ``LightningModule.log``: timings differ between two runs, logged metrics must not
   (``tests/test_exact_resume.py``).
 - **hp_metric**: no ``hp_metric = -1`` placeholder; the hyperparameters are declared
@@ -42,12 +43,24 @@ def env_step(trainer) -> int:
     return int(steps) if steps is not None else int(trainer.global_step)
 
 
+def stage_time(trainer, key: str, seconds: float) -> None:
+    """Add ``seconds`` to the staged wall time ``time/<key>_s`` of the epoch being run, on
+    every logger that takes staged metrics (evaluation, checkpoints, videos: the work that
+    runs after an epoch's last step and before its metrics are written)."""
+    for logger in getattr(trainer, "loggers", ()):
+        if hasattr(logger, "add_staged"):
+            logger.add_staged(f"time/{key}_s", seconds)
+
+
 class PhaseTimer:
     """Host wall time of each phase in one epoch, and its rate.
 
-    :meth:`lap` closes a step of ``phase``: the time since the previous lap (or since
-    the timer started) counts to it, so a batch's sampling, which Lightning runs right
-    before its step, counts to its phase. ``count`` is what the step did: env steps for
+    The agent starts one at the start of every epoch (``on_train_epoch_start``, before
+    Lightning draws the epoch's first batch). :meth:`lap` closes a step of ``phase``: the
+    time since the previous lap (or since the timer started) counts to it, so a batch's
+    sampling, which Lightning runs right before its step (the DataModule's
+    ``on_before_batch_transfer``: for ``collect`` the env steps, policy inference and
+    replay writes), counts to its phase. ``count`` is what the step did: env steps for
     ``collect``, one update otherwise. On a GPU, kernels still running at a phase's end
     count to the next step that waits for them."""
 
@@ -128,6 +141,10 @@ class SimulusTensorBoardLogger(TensorBoardLogger):
         a later value of the same key replaces an earlier one."""
         self._staged.update(metrics)
 
+    def add_staged(self, key: str, value: float) -> None:
+        """Add ``value`` to the staged metric ``key`` (a wall time several calls make up)."""
+        self._staged[key] = self._staged.get(key, 0.0) + float(value)
+
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
         metrics = dict(metrics)
         x = self.x(step, metrics)
@@ -150,7 +167,7 @@ class SimulusTensorBoardLogger(TensorBoardLogger):
             out["time/epoch_s"] = wall
             phases = sum(v for k, v in out.items() if k.startswith("time/") and k != "time/epoch_s")
             if phases:
-                out["time/other_s"] = max(wall - phases, 0.0)  # evaluation, checkpoints, callbacks
+                out["time/other_s"] = max(wall - phases, 0.0)  # Lightning and callbacks not timed themselves
             if wall > 0:
                 out["perf/env_steps_per_s"] = (x - steps) / wall
             self._epoch_mark = (now, x)

@@ -16,6 +16,7 @@ import torch
 import yaml
 
 from ..envs.registry import canonical_env_id
+from ..logger import stage_time
 from .evaluator import run_episodes
 from .results import DEFAULT_VARIANT, RESULT_FILENAME, write_result
 
@@ -85,7 +86,9 @@ class EvaluationCallback(pl.Callback):
         epoch = trainer.current_epoch + 1
         if not self.every_n_epochs or epoch % self.every_n_epochs or trainer.sanity_checking:
             return
+        started = time.perf_counter()
         returns = self.evaluate(trainer, pl_module, self.episodes, seed_offset=epoch)
+        stage_time(trainer, "eval", time.perf_counter() - started)
         entry = {"epoch": epoch, "env_steps": int(trainer.datamodule.env_steps), "mean_return": float(np.mean(returns)),
                  "returns": returns}
         self.curve.append(entry)
@@ -94,13 +97,15 @@ class EvaluationCallback(pl.Callback):
     def final_evaluation(self, trainer, pl_module) -> list[float]:
         # Lightning has put its SIGTERM handler away by on_fit_end: a long final
         # evaluation watches for SIGTERM itself, so that it stays interruptible.
+        started = time.perf_counter()
         with _sigterm_flag() as stopped:
             returns = self.evaluate(trainer, pl_module, self.final_episodes, seed_offset=0,
                                     should_stop=lambda: stopped() or trainer.datamodule.should_stop())
         self.final_returns = returns
         if trainer.logger is not None and trainer.is_global_zero:
             trainer.logger.log_metrics({"eval/final_mean_return": float(np.mean(returns)),
-                                        "eval/final_episodes": float(len(returns))}, step=trainer.global_step)
+                                        "eval/final_episodes": float(len(returns)),
+                                        "time/final_eval_s": time.perf_counter() - started}, step=trainer.global_step)
         self.write(trainer, pl_module)
         return returns
 

@@ -35,6 +35,8 @@ import numpy as np
 import torch
 from lightning.pytorch.utilities import rank_zero_info
 
+from ..logger import stage_time
+
 EXTRA = "pip install 'simulus[video]'"
 FORMATS = ("mp4", "gif")
 
@@ -274,9 +276,7 @@ class VideoCallback(pl.Callback):
         if self.every_n_epochs and epoch % self.every_n_epochs == 0 and not trainer.sanity_checking:
             started = time.perf_counter()
             self.record(trainer, pl_module, prefix="video/", name=f"epoch{epoch:04d}", seed_offset=epoch)
-            for logger in trainer.loggers:
-                if hasattr(logger, "stage"):
-                    logger.stage({"time/video_s": time.perf_counter() - started})
+            stage_time(trainer, "video", time.perf_counter() - started)
 
     def on_test_epoch_end(self, trainer, pl_module) -> None:
         self.record(trainer, pl_module, prefix="video/test_", name="test", seed_offset=-2)
