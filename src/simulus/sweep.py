@@ -682,7 +682,17 @@ class SweepJob:
         try:
             # submitit: calls self.checkpoint(), saves the DelayedSubmission it returns, requeues, exits
             self._submitit_handler(signum, frame)
-        except Exception as err:  # not requeued (timed out too many times, scontrol failed)
+        except subprocess.CalledProcessError as err:  # scontrol requeue refused
+            if not _requeued_by_slurm():
+                self._write_state(state="failed", message=f"preempted by {name} and not requeued: {err}")
+                raise
+            # SLURM requeues the job itself (scontrol requeue, preemption by requeue): the SIGTERM was its
+            # own, and a second requeue is refused. The checkpointed submission is saved: exit as submitit does.
+            self._write_state(state="preempted", message="requeued by SLURM: resumes from its last checkpoint")
+            print(f"simulus sweep: {self.spec.run_id}: SLURM requeued the job itself; it resumes from its last "
+                  "checkpoint", file=sys.stderr, flush=True)
+            sys.exit(-1)
+        except Exception as err:  # not requeued (timed out too many times)
             self._write_state(state="failed", message=f"preempted by {name} and not requeued: {err}")
             raise
 
@@ -793,6 +803,25 @@ class SweepJob:
         raise RunFailedError(f"{spec.run_id}: simulus fit {reason}; see {log_path}\n{_tail(log_path)}")
 
 
+def _requeued_by_slurm() -> bool:
+    """Whether SLURM has requeued this job (array task) since it started: its restart count
+    (``scontrol show job``) is above the one this attempt started with (``SLURM_RESTART_COUNT``)."""
+    job = os.environ.get("SLURM_ARRAY_JOB_ID")
+    job = f"{job}_{os.environ['SLURM_ARRAY_TASK_ID']}" if job and "SLURM_ARRAY_TASK_ID" in os.environ else \
+        os.environ.get("SLURM_JOB_ID")
+    if not job or shutil.which("scontrol") is None:
+        return False
+    try:
+        text = subprocess.run(["scontrol", "show", "job", "--oneliner", job], capture_output=True, text=True,
+                              timeout=60).stdout
+    except (OSError, subprocess.SubprocessError):
+        return False
+    fields = dict(word.split("=", 1) for word in text.split() if "=" in word)
+    restarts = fields.get("Restarts", "")
+    started_with = os.environ.get("SLURM_RESTART_COUNT", "0")
+    return restarts.isdigit() and started_with.isdigit() and int(restarts) > int(started_with)
+
+
 def _die_with_parent() -> None:
     """Linux: SIGTERM this process when its parent (the job) dies, so no fit outlives its job."""
     if not sys.platform.startswith("linux"):
@@ -873,22 +902,56 @@ def checkpoint_env_steps(run_dir: Path) -> int | None:
 
 
 def _slurm_states(job_ids: Sequence[str]) -> dict[str, str]:
-    """``queued`` / ``running`` / ``ended`` of SLURM jobs from sacct ({} when sacct is not here)."""
-    if not job_ids or shutil.which("sacct") is None:
+    """``queued`` / ``running`` / ``ended`` of SLURM jobs: from sacct, and for the jobs it does not
+    know, from squeue ({} when neither is here)."""
+    if not job_ids:
         return {}
+    out = _sacct_states(job_ids) if shutil.which("sacct") else {}
+    missing = [job_id for job_id in job_ids if job_id not in out]
+    if missing and shutil.which("squeue"):
+        out.update(_squeue_states(missing))
+    return out
+
+
+def _sacct_states(job_ids: Sequence[str]) -> dict[str, str]:
+    """sacct's answer, read by submitit's parser (array ranges such as ``12_[0-3]`` included). A
+    cluster without an accounting database (``AccountingStorageType=accounting_storage/none``) has
+    sacct but no answer (it exits 1): {} then, without the error on stderr, and squeue answers."""
     from submitit.slurm.slurm import SlurmInfoWatcher
 
     watcher = SlurmInfoWatcher(delay_s=0)
     for job_id in job_ids:
         watcher.register_job(job_id)
-    watcher.update()
+    command = watcher._make_command()
+    try:
+        output = subprocess.check_output(command, stderr=subprocess.PIPE, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    info = watcher.read_info(output)
     out = {}
     for job_id in job_ids:
-        words = watcher.get_state(job_id, mode="cache").split()  # "CANCELLED by 123" -> CANCELLED
+        words = str(info.get(job_id, {}).get("State", "")).split()  # "CANCELLED by 123" -> CANCELLED
         raw = words[0].upper() if words else ""
         if raw and raw != "UNKNOWN":
             out[job_id] = _SLURM_LIVE.get(raw, "ended")
     return out
+
+
+def _squeue_states(job_ids: Sequence[str]) -> dict[str, str]:
+    """squeue's answer (every state, array tasks one a line) for the jobs slurmctld still holds
+    (ended ones for ``MinJobAge``, 300 s by default); a job it has forgotten is not answered."""
+    arrays = sorted({job_id.split("_")[0] for job_id in job_ids})
+    cmd = ["squeue", "--noheader", "--array", "--states=all", "--format=%i|%T", f"--jobs={','.join(arrays)}"]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    found = {}
+    for line in proc.stdout.splitlines():  # rc 1 when it knows none of the jobs: nothing is found
+        job_id, _, raw = line.strip().partition("|")
+        if job_id and raw:
+            found[job_id] = _SLURM_LIVE.get(raw.strip().upper(), "ended")
+    return {job_id: found[job_id] for job_id in job_ids if job_id in found}
 
 
 def _scheduler_states(manifest: dict) -> dict[str, str]:
@@ -1151,6 +1214,22 @@ def launch_local(sweep_dir: Path, manifest: dict, runs: Sequence[dict], settings
     return [finished[r["id"]] for r in runs]
 
 
+BATCH_SIGNAL_FORWARDING = [
+    "# simulus sweep: the batch shell passes the signals sent to it (scancel --batch, a B: --signal) on to the",
+    "# job step and waits for the step. A shell runs no trap while a command runs in front of it, and a",
+    "# signal it does not trap ends it, and with it the job, before the run can checkpoint and requeue.",
+    "srun() {",
+    "  command srun \"$@\" &",
+    "  local step=$!",
+    "  trap 'kill -s USR1 '\"$step\" USR1; trap 'kill -s USR2 '\"$step\" USR2; trap 'kill -s TERM '\"$step\" TERM",
+    "  while kill -0 \"$step\" 2>/dev/null; do wait \"$step\"; done",
+    "  wait \"$step\"",
+    "}",
+]
+"""Setup lines of every sbatch script: submitit's last line, ``srun ... python -m submitit.core._submit``,
+runs the step through this function."""
+
+
 def _slurm_parameters(settings: dict, sweep_dir: Path) -> dict[str, Any]:
     params: dict[str, Any] = {
         "job_name": settings.get("job_name") or f"simulus-{sweep_dir.name}",
@@ -1165,8 +1244,7 @@ def _slurm_parameters(settings: dict, sweep_dir: Path) -> dict[str, Any]:
     if settings.get("mem_gb") is not None:
         mem = float(settings["mem_gb"])
         params["mem"] = f"{int(mem)}GB" if mem == int(mem) else f"{int(mem * 1024)}MB"
-    if settings.get("setup"):
-        params["setup"] = list(settings["setup"])
+    params["setup"] = [*BATCH_SIGNAL_FORWARDING, *settings.get("setup", [])]
     if settings.get("additional"):
         params["additional_parameters"] = dict(settings["additional"])
     return params
@@ -1190,16 +1268,85 @@ def slurm_executor(sweep_dir: Path, settings: dict):
     return executor
 
 
+_SLURM_OPTION_WORDS = (  # (words of sbatch's error, the --slurm.* setting it is about)
+    (("partition",), "partition"), (("account", "association"), "account"), (("qos",), "qos"),
+    (("feature", "constraint"), "constraint"), (("gres", "gpu"), "gpus_per_node"), (("memory",), "mem_gb"),
+    (("time limit",), "timeout_min"), (("cpu", "processor"), "cpus_per_task"), (("array",), "array_parallelism"),
+)
+_SLURM_LIMIT_SETTINGS = ("partition", "account", "qos", "timeout_min", "cpus_per_task", "mem_gb", "gpus_per_node",
+                         "constraint")
+
+
+def _sbatch_refusal(err: BaseException | str, settings: dict, after: str) -> str:
+    """One paragraph: what sbatch said, the ``--slurm.*`` setting(s) it refused, what happened."""
+    text = str(err)
+    said = [line.split("error:", 1)[1].strip() for line in text.splitlines() if "error:" in line]
+    said = list(dict.fromkeys(s for s in said if s)) or [" ".join(text.split())[-300:]]
+    lowered = " ".join(said).lower()
+
+    def shown(key: str) -> str:
+        value = settings.get(key)
+        return f"--slurm.{key} {value}" if value is not None else f"--slurm.{key} (not given: the cluster's default)"
+
+    named = [key for words, key in _SLURM_OPTION_WORDS if any(w in lowered for w in words)]
+    if "partition configuration" in lowered or "account/partition" in lowered:
+        # AllowAccounts / DenyAccounts / AllowQos, or a partition limit: any setting the job gives
+        named = ["partition", *[k for k in _SLURM_LIMIT_SETTINGS[1:]
+                                if settings.get(k) is not None and settings.get(k) != SLURM_DEFAULTS.get(k)]]
+    named = list(dict.fromkeys(named))
+    if named:
+        what = (f"SLURM refuses {shown(named[0])}" if len(named) == 1 else
+                f"SLURM refuses one of {', '.join(shown(k) for k in named)}")
+        hint = (" (sinfo lists the partitions, sacctmgr show associations user=$USER the accounts and QOS you may "
+                "use); fix it on the command line")
+    else:
+        what, hint = "SLURM refuses the job's settings", " (see the --slurm.* options: simulus sweep --help)"
+    return f"sbatch refused the job array: {'; '.join(said)}. {what}{hint}. {after}"
+
+
+def check_slurm_submission(executor, n_runs: int, settings: dict) -> None:
+    """``sbatch --test-only`` of the sweep's job array (a script with its ``#SBATCH`` lines that
+    runs nothing), in a temporary directory: an unknown partition, a time limit above the
+    partition's, a job the cluster could never run fails here, before anything is written.
+
+    Raises:
+        SweepError: sbatch's answer and the ``--slurm.*`` setting it refused.
+    """
+    import tempfile
+
+    from submitit.slurm.slurm import _make_sbatch_string
+
+    if shutil.which("sbatch") is None:  # the submission itself says why
+        return
+    parameters = {k: v for k, v in executor.parameters.items() if k != "map_count"}
+    with tempfile.TemporaryDirectory(prefix="simulus-sbatch-") as tmp:
+        text = _make_sbatch_string(command="true", folder=tmp, map_count=n_runs if n_runs > 1 else None, **parameters)
+        script = Path(tmp) / "test-only.sh"
+        script.write_text(text)
+        try:
+            proc = subprocess.run(["sbatch", "--test-only", str(script)], capture_output=True, text=True,
+                                  timeout=120, cwd=tmp)
+        except (OSError, subprocess.SubprocessError) as err:
+            raise SweepError(f"--launcher slurm: sbatch --test-only could not run ({err}); nothing was "
+                             "submitted or written") from None
+    if proc.returncode != 0:
+        raise SweepError(_sbatch_refusal(proc.stderr or proc.stdout, settings,
+                                         "Nothing was submitted or written."))
+
+
 def launch_slurm(sweep_dir: Path, manifest: dict, runs: Sequence[dict], settings: dict, executor=None,
-                 out: Callable[[str], None] = print) -> list[str]:
-    """Submit ``runs`` as one SLURM job array; returns the job ids (``<array>_<index>``)."""
+                 out: Callable[[str], None] = print, on_refusal: Callable[[], str] | None = None) -> list[str]:
+    """Submit ``runs`` as one SLURM job array; returns the job ids (``<array>_<index>``).
+    ``on_refusal``: called when sbatch refuses the array (it undoes what the command wrote);
+    what it returns ends the error message."""
     executor = executor or slurm_executor(sweep_dir, settings)
     specs = _specs(sweep_dir, manifest, runs)
     try:
         jobs = executor.submit_array([SweepJob(spec) for spec in specs])
     except Exception as err:  # noqa: BLE001 - sbatch's own message says why
-        raise SweepError(f"sbatch refused the job array: {err}\nThe runs stay pending in {manifest_path(sweep_dir)}: "
-                         f"simulus sweep resume {sweep_dir} submits them") from None
+        after = (on_refusal() if on_refusal is not None else
+                 f"The runs stay pending in {manifest_path(sweep_dir)}: simulus sweep resume {sweep_dir} submits them")
+        raise SweepError(_sbatch_refusal(err, settings, after)) from None
     folder = sweep_dir / SUBMITIT_DIRNAME / "%j"
     for run, job in zip(runs, jobs):
         _record_submission(sweep_dir, run["id"], str(job.job_id), "slurm", folder)
@@ -1238,11 +1385,11 @@ def _launcher_settings(manifest_launcher: dict | None, args: argparse.Namespace)
 
 
 def _launch(sweep_dir: Path, manifest: dict, runs: list[dict], launcher: dict, executor=None,
-            locked: bool = False) -> int:
+            locked: bool = False, on_refusal: Callable[[], str] | None = None) -> int:
     """Submit ``runs`` with ``launcher``; for the local launcher, wait and show the status table
-    (``locked``: the caller holds :func:`local_launcher_lock`)."""
+    (``locked``: the caller holds :func:`local_launcher_lock`; ``on_refusal``: see :func:`launch_slurm`)."""
     if launcher["kind"] == "slurm":
-        launch_slurm(sweep_dir, manifest, runs, launcher["slurm"], executor=executor)
+        launch_slurm(sweep_dir, manifest, runs, launcher["slurm"], executor=executor, on_refusal=on_refusal)
         print(f"follow it with: simulus sweep status {sweep_dir}")
         return 0
     try:
@@ -1334,15 +1481,48 @@ def cmd_create(args: argparse.Namespace, overrides: list[str]) -> int:
             print(f"  {run['id']}: simulus fit {shlex.join(run['overrides'])}")
         return 0
     executor = slurm_executor(sweep_dir, launcher["slurm"]) if launcher["kind"] == "slurm" else None
+    if executor is not None:
+        check_slurm_submission(executor, len(new_runs), launcher["slurm"])
     if not args.no_check:
         _validate_fit(draft, new_runs[0], sweep_dir)
     entry = {"command": "sweep", "at": _now(), "added": [r["id"] for r in new_runs], "launcher": launcher["kind"],
              "argv": list(getattr(args, "_argv", []))}
+    undo = _undo_new_runs(sweep_dir, existing, [r["id"] for r in new_runs]) if executor is not None else None
     with contextlib.ExitStack() as stack:
         if launcher["kind"] == "local":
             stack.enter_context(local_launcher_lock(sweep_dir))
         manifest = _write_new_runs(sweep_dir, manifest, existing, new_runs, entry, config, overrides, launcher)
-        return _launch(sweep_dir, manifest, new_runs, launcher, executor=executor, locked=True)
+        return _launch(sweep_dir, manifest, new_runs, launcher, executor=executor, locked=True, on_refusal=undo)
+
+
+def _undo_new_runs(sweep_dir: Path, existing: dict | None, run_ids: list[str]) -> Callable[[], str]:
+    """What undoes a sweep command whose job array sbatch refused (an account SLURM refuses passes
+    ``sbatch --test-only``): a new sweep's directory goes (it was absent or empty), an extended
+    sweep loses the runs and the files this command added."""
+    created = not sweep_dir.exists()
+    before = set((sweep_dir / SUBMITIT_DIRNAME).rglob("*"))
+
+    def undo() -> str:
+        if existing is None:
+            if created:
+                shutil.rmtree(sweep_dir, ignore_errors=True)
+            else:
+                for path in sorted(set(sweep_dir.iterdir())):
+                    shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+            return f"Nothing was submitted, and {sweep_dir} was removed again."
+
+        def change(m: dict) -> None:
+            m["runs"] = [r for r in m["runs"] if r["id"] not in run_ids]
+            if m.get("history") and m["history"][-1].get("added") == run_ids:
+                m["history"].pop()
+
+        update_manifest(sweep_dir, change)
+        for path in sorted(set((sweep_dir / SUBMITIT_DIRNAME).rglob("*")) - before, reverse=True):
+            with contextlib.suppress(OSError):
+                path.rmdir() if path.is_dir() and not path.is_symlink() else path.unlink()
+        return f"Nothing was submitted, and the runs this command added to {manifest_path(sweep_dir)} were taken out again."
+
+    return undo
 
 
 def _write_new_runs(sweep_dir: Path, manifest: dict, existing: dict | None, new_runs: list[dict], entry: dict,
