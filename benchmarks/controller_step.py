@@ -24,6 +24,21 @@ uses (``_measure.py``): ``flops_per_step``, ``matmul_peak_*_gflops``, ``mfu_fp32
 ``mfu_bf16``, ``aten_ops_per_step`` (``kernel_ops_per_step`` of them not views), ``sync_ops_per_step``, ``peak_live_tensor_gb``.
 ``--precision fp32`` times fp32 only, for a CPU without bf16 units (it emulates bf16
 tens of times slower); what is not timed is ``null`` in the JSON.
+
+    python benchmarks/controller_step.py --config suite/cartpole        # a config's real controller step
+    python benchmarks/controller_step.py --config atari --device cuda
+
+``--config NAME`` (a shipped config's name or a YAML file; further ``--a.b c`` arguments
+override it) times that config's real controller update as ``simulus fit`` runs it: its
+modules (``simulus.visualize.build_agent``), its batch (``model.schedule.controller.batch_size``),
+burn-in and imagination horizon (``model.imagination``; ``--horizon`` / ``--burn-in`` /
+``--batch`` override them), burn-in segments drawn by the phase table from a replay filled
+with ``--collect`` real steps, image tokens from the replay's cache (``_measure.train_step``).
+
+``--device cuda`` runs it on the GPU (synchronised clocks, matmul peaks on that GPU with fp32
+as TF32, ``peak_gpu_memory_gb``, device-to-host copies counted as host syncs); the
+tokenize / imagine shares are measured on the CPU only (timing the parts on a GPU would need
+a synchronisation inside the step) and read ``null`` there. ``--profile`` adds ``profile_top10``.
 """
 
 from __future__ import annotations
@@ -35,7 +50,10 @@ import time
 from contextlib import contextmanager
 
 import torch
-from _measure import PRECISIONS, add_precision_argument, instrument, machine_fraction, peaks, percent, rounded
+from _measure import (PRECISIONS, add_config_arguments, add_device_argument, add_precision_argument, autocast, build_config,
+                      clock, device_facts, draw, fill_replay, instrument, machine_fraction, memory_fields, min_collect,
+                      optimizers_of, peak_memory_gb, peaks, percent, profile_top10, reset_peak_memory, resolve_device,
+                      rounded, train_step)
 
 from simulus.modules.controller import ControllerModule, ImaginationConfig
 from simulus.modules.optim import OptimConfig, make_optimizer
@@ -69,9 +87,107 @@ def timed(acc: dict, key: str):
     acc[key] = acc.get(key, 0.0) + time.perf_counter() - t0
 
 
+def patch_shares(tokenizer, world_model, parts: dict) -> None:
+    """Time the step's tokenization (encoder) and world-model imagination steps into ``parts``
+    (instance attributes over the nets' methods; the ControllerModule calls them)."""
+    enc, step = tokenizer.encode, world_model.step
+
+    def encode(obs, cached=None):
+        with timed(parts, "tokenize"):
+            return enc(obs, cached)
+
+    def wm_step(*a, **k):
+        with timed(parts, "imagine_wm"):
+            return step(*a, **k)
+
+    tokenizer.encode, world_model.step = encode, wm_step
+
+
+def time_precisions(args, device, one, parts: dict, shares: bool) -> dict:
+    """``one(bf16) -> seconds`` per precision (one warm-up, then ``--steps``), with each precision's
+    peak GPU memory (``memory``) and tokenize / imagine shares (``{name}_share``, CPU only)."""
+    results, memory = {}, {}
+    for name in PRECISIONS[args.precision]:
+        bf16 = name == "bf16"
+        one(bf16)  # warm-up
+        parts.clear()
+        reset_peak_memory(device)
+        times = [one(bf16) for _ in range(args.steps)]
+        memory[name] = peak_memory_gb(device)
+        results[name] = sum(times) / len(times)
+        share = {k: round(v / sum(times), 3) for k, v in parts.items()} if shares else None
+        results[f"{name}_share"] = share
+        shown = (f" (tokenize {share.get('tokenize', 0):.0%}, world-model imagination {share.get('imagine_wm', 0):.0%})"
+                 if shares else "") + (f", peak GPU memory {memory[name]:.2f} GB" if memory[name] is not None else "")
+        print(f"{name}: {results[name]:.3f} s/step{shown}")
+    results["memory"] = memory
+    return results
+
+
+def report(args, results: dict, counts: dict, peak: dict, device, fields: dict, profiled) -> None:
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    fraction = machine_fraction(counts, results.get("fp32"), results.get("bf16"), peak)
+    print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {percent(fraction['mfu_fp32'])} fp32, "
+          f"{percent(fraction['mfu_bf16'])} bf16; {counts['aten_ops_per_step']:,} aten ops ("
+          f"{counts['kernel_ops_per_step']:,} not views), "
+          f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
+          f"{counts['peak_live_tensor_gb']:.2f} GB")
+    out = {**fraction, "benchmark": "controller_step", **fields, **device_facts(device),
+           **memory_fields(results["memory"]), "threads": torch.get_num_threads(),
+           **{f"{name}_s_per_step": rounded(results.get(name)) for name in ("fp32", "bf16")},
+           **{f"{name}_share": results.get(f"{name}_share") for name in ("fp32", "bf16")},
+           "peak_rss_gb": round(rss, 3)}
+    if args.profile:
+        out["profile_top10"] = profile_top10(profiled, device)
+    print(json.dumps(out))
+
+
+def config_main(args, extra: list[str]) -> None:
+    """``--config``: the config's real controller update on burn-in segments of its own replay."""
+    device = resolve_device(args.device)
+    if args.horizon is not None:
+        extra = [*extra, "--model.imagination.horizon", str(args.horizon)]
+    if args.burn_in is not None:
+        extra = [*extra, "--model.imagination.burn_in", str(args.burn_in)]
+    cli, agent, dm, stem = build_config(args.config, args.env, extra)
+    torch.manual_seed(0)
+    batch = args.batch or agent.schedule.controller.batch_size
+    collect = args.collect or min_collect(agent)
+    collect_s, _ = fill_replay(agent, dm, collect, device)
+    optimizers = optimizers_of(agent)
+    im, net = agent.imagination, agent.controller.net
+    L = im.burn_in + agent.world_model_cfg.context
+    n_params = sum(q.numel() for q in net.parameters())
+    print(f"{stem} ({dm.env_cfg.id}): controller {n_params:,} parameters; batch {batch} x {L} frames, horizon "
+          f"{im.horizon}; replay of {collect} real steps ({collect_s * 1e3:.1f} ms an env step), "
+          f"{torch.get_num_threads()} threads, device {device}")
+    parts: dict[str, float] = {}
+    shares = device.type == "cpu"
+    if shares:
+        patch_shares(agent.tokenizer.net, agent.world_model.net, parts)
+    peak = peaks(device, args.peak_budget)
+    print(f"matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
+
+    def one(bf16: bool, data: dict | None = None) -> float:
+        data = data if data is not None else draw(dm, "controller", batch, device)  # outside the clock
+        t0 = clock(device)
+        train_step(agent, "controller", data, optimizers, bf16)
+        return clock(device) - t0
+
+    results = time_precisions(args, device, one, parts, shares)
+    data = draw(dm, "controller", batch, device)
+    counts = instrument(lambda: one(False, data), device)
+    report(args, results, counts, peak, device, {
+        "preset": None, "config": stem, "env": dm.env_cfg.id, "cached_tokens": "image" in agent.obs_spec,
+        "batch": batch, "frames_per_segment": L, "horizon": im.horizon, "burn_in": im.burn_in,
+        "parameters": n_params, "collected_steps": collect},
+        lambda: one(args.precision != "fp32", data))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=list(PRESETS), default="atari")
+    p.add_argument("--preset", choices=list(PRESETS), default="atari",
+                   help="a preset of the paper's (or the suite's) shapes, random frames; ignored with --config")
     p.add_argument("--batch", type=int, default=None, help="segments per step (default: the preset's)")
     p.add_argument("--burn-in", type=int, default=None)
     p.add_argument("--horizon", type=int, default=None)
@@ -80,8 +196,18 @@ def main() -> None:
     p.add_argument("--cached-tokens", action="store_true",
                    help="frames already tokenized (the replay buffer's token cache in steady state: a frame is "
                         "encoded once per tokenizer version, not once per sample)")
+    p.add_argument("--profile", action="store_true", help="add profile_top10: torch.profiler's top ops of one step")
     add_precision_argument(p)
-    args = p.parse_args()
+    add_device_argument(p)
+    add_config_arguments(p)
+    args, extra = p.parse_known_args()
+    if args.config:
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        return config_main(args, extra)
+    if extra:
+        p.error(f"unrecognized arguments: {' '.join(extra)} (config overrides need --config)")
+    device = resolve_device(args.device)
     preset = PRESETS[args.preset]
     for key in ("batch", "burn_in", "horizon"):
         if getattr(args, key) is None:
@@ -92,68 +218,45 @@ def main() -> None:
     nets = build_networks(preset["obs"], preset["action"], TokenizerConfig(image={"perceptual_weight": 0.0}),
                           WorldModelConfig(**preset["world_model"]), ControllerConfig(**preset["controller"]))
     module = ControllerModule(nets.controller, None, ImaginationConfig(horizon=args.horizon, burn_in=args.burn_in),
-                              nets.tokenizer, nets.world_model, nets.action_tokenizer)
+                              nets.tokenizer, nets.world_model, nets.action_tokenizer).to(device)
     opt = make_optimizer(nets.controller, OptimConfig(lr=2e-4, weight_decay=0.01, grad_clip=3.0))  # the project's (fused)
     L = args.burn_in + nets.world_model.cfg.context
     batch = {"obs": preset["frames"](args.batch, L), "mask": torch.ones(args.batch, L),
              "actions": (torch.randint(0, preset["action"].n, (args.batch, L)) if preset["action"].kind == "discrete"
                          else torch.rand(args.batch, L, preset["action"].n) * 2 - 1)}
+    batch = {k: ({kk: vv.to(device) for kk, vv in v.items()} if isinstance(v, dict) else v.to(device))
+             for k, v in batch.items()}
 
     if args.cached_tokens:
         batch["obs_tokens"] = nets.tokenizer.encode(batch["obs"])
 
-    # split the time: tokenization (encoder) vs. world-model imagination steps
+    # split the time: tokenization (encoder) vs. world-model imagination steps (CPU only)
     parts: dict[str, float] = {}
-    enc, step = nets.tokenizer.encode, nets.world_model.step
-
-    def encode(obs, cached=None):
-        with timed(parts, "tokenize"):
-            return enc(obs, cached)
-
-    def wm_step(*a, **k):
-        with timed(parts, "imagine_wm"):
-            return step(*a, **k)
-
-    nets.tokenizer.encode, nets.world_model.step = encode, wm_step
+    shares = device.type == "cpu"
+    if shares:
+        patch_shares(nets.tokenizer, nets.world_model, parts)
 
     def one(bf16: bool) -> float:
-        t0 = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        t0 = clock(device)
+        with autocast(device, bf16):
             out = module.compute_loss(batch)
         opt.zero_grad(set_to_none=True)
         out.loss.backward()
         torch.nn.utils.clip_grad_norm_(nets.controller.parameters(), 3.0)
         opt.step()
-        return time.perf_counter() - t0
+        return clock(device) - t0
 
     n_params = sum(q.numel() for q in nets.controller.parameters())
     print(f"controller {n_params:,} parameters; batch {args.batch} x {L} frames, horizon {args.horizon}, "
-          f"{torch.get_num_threads()} threads")
-    results = {}
-    peak = peaks()
+          f"{torch.get_num_threads()} threads, device {device}")
+    peak = peaks(device, args.peak_budget)
     print(f"matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
-    for name in PRECISIONS[args.precision]:
-        bf16 = name == "bf16"
-        one(bf16)  # warm-up
-        parts.clear()
-        times = [one(bf16) for _ in range(args.steps)]
-        results[name] = sum(times) / len(times)
-        share = {k: round(v / sum(times), 3) for k, v in parts.items()}
-        results[f"{name}_share"] = share
-        print(f"{name}: {results[name]:.2f} s/step (tokenize {share.get('tokenize', 0):.0%}, "
-              f"world-model imagination {share.get('imagine_wm', 0):.0%})")
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    counts = instrument(lambda: one(False))
-    fraction = machine_fraction(counts, results.get("fp32"), results.get("bf16"), peak)
-    print(f"{counts['flops_per_step'] / 1e9:.1f} GFLOP/step: MFU {percent(fraction['mfu_fp32'])} fp32, "
-          f"{percent(fraction['mfu_bf16'])} bf16; {counts['aten_ops_per_step']:,} aten ops ("
-          f"{counts['kernel_ops_per_step']:,} not views), "
-          f"{counts['sync_ops_per_step']} host syncs {counts['sync_ops']}; live tensors peak "
-          f"{counts['peak_live_tensor_gb']:.2f} GB")
-    print(json.dumps({**fraction, "benchmark": "controller_step", "preset": args.preset, "cached_tokens": args.cached_tokens, "batch": args.batch, "frames_per_segment": L, "horizon": args.horizon,
-                      "threads": torch.get_num_threads(), **{f"{name}_s_per_step": rounded(results.get(name)) for name in ("fp32", "bf16")},
-                      **{f"{name}_share": results.get(f"{name}_share") for name in ("fp32", "bf16")},
-                      "peak_rss_gb": round(rss, 3)}))
+    results = time_precisions(args, device, one, parts, shares)
+    counts = instrument(lambda: one(False), device)
+    report(args, results, counts, peak, device, {
+        "preset": args.preset, "config": None, "cached_tokens": args.cached_tokens, "batch": args.batch,
+        "frames_per_segment": L, "horizon": args.horizon, "burn_in": args.burn_in, "parameters": n_params},
+        lambda: one(args.precision != "fp32"))
 
 
 if __name__ == "__main__":

@@ -20,50 +20,33 @@ batches use the hardware worse; the JSON says which fraction was used).
 Prints a table and, as the LAST line, one JSON object with ``hours`` per phase,
 ``total_hours``, ``seconds_per_step`` per phase, ``steps_per_run`` per phase and
 the settings used.
+
+``--device cuda`` runs the agent on the GPU (the acting policy too, as ``simulus fit
+--trainer.accelerator gpu`` does; clocks read after ``torch.cuda.synchronize``) and
+``--precision bf16`` times the phases under bf16 autocast (``--trainer.precision
+bf16-mixed``). The agent, its replay and the training step are ``_measure``'s
+(``build_config``, ``fill_replay``, ``draw``, ``train_step``), shared with the step
+benchmarks' ``--config``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import time
-from pathlib import Path
 
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_ENV = {"atari": "Breakout", "dmc": "walker-run", "craftax": "Craftax-Symbolic-v1"}
-
-
-def build(config: str, env_id: str | None, extra: list[str]):
-    from simulus.visualize import build_agent
-
-    args = ["--data.replay_storage", "memory"]
-    if env_id:
-        args += ["--data.env.id", env_id]
-    if "atari" in Path(config).stem:
-        args += ["--model.tokenizer.image.perceptual_weight", "0"]  # the LPIPS weights may be absent here
-    return build_agent(config, *args, *extra)
+from _measure import (add_device_argument, build_config, clock, device_facts, draw, fill_replay, optimizers_of,
+                      resolve_device, train_step)
 
 
-def phase_step(agent, dm, phase: str, batch_size: int, optimizers: dict) -> float:
+def phase_step(agent, dm, phase: str, batch_size: int, optimizers: dict, bf16: bool = False) -> float:
     """Seconds of one training step of ``phase``: the agent's training_step without Lightning
-    (the phase table's batch, loss, optimiser step and after-step hook)."""
-    from simulus.phases import PHASES
-    from simulus.schedule import PlanStep
-
-    batch = dm.sample(PlanStep(phase, batch_size=batch_size))
-    row, module = PHASES[phase], getattr(agent, phase)
-    t0 = time.perf_counter()
-    agent.add_cached_tokens(row, batch)
-    opt = optimizers[phase]
-    opt.zero_grad(set_to_none=True)
-    out = module.backward_step(batch, lambda loss: loss.backward())  # micro-batched as in training
-    torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], module.optim.grad_clip)
-    opt.step()
-    if row.after_step is not None:
-        row.after_step(agent, batch, out)
-    return time.perf_counter() - t0
+    (the phase table's batch, loss, optimiser step and after-step hook), the batch drawn
+    (and moved to the agent's device) before the clock starts."""
+    batch = draw(dm, phase, batch_size, agent.device)
+    t0 = clock(agent.device)
+    train_step(agent, phase, batch, optimizers, bf16)
+    return clock(agent.device) - t0
 
 
 def main() -> None:
@@ -75,33 +58,32 @@ def main() -> None:
     p.add_argument("--batch-fraction", type=float, default=1.0)
     p.add_argument("--eval-episode-steps", type=int, default=0)
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="time the phases in fp32 (TF32 on CUDA) or under bf16 autocast (bf16-mixed)")
+    add_device_argument(p)
     args, extra = p.parse_known_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    from simulus.cli import resolve_config
-
-    config = resolve_config(args.config)
-    stem = Path(config).stem
-    cli, agent, dm = build(config, args.env or DEFAULT_ENV.get(stem), extra)
+    device = resolve_device(args.device)
+    cli, agent, dm, stem = build_config(args.config, args.env, extra)
     sched = agent.schedule
     max_epochs = cli.config.get("trainer", {}).get("max_epochs") or sched.collection_epochs
     print(f"{stem} ({dm.env_cfg.id}): {max_epochs} epochs, {sched.total_env_steps:,} env steps; "
-          f"{torch.get_num_threads()} threads")
+          f"{torch.get_num_threads()} threads, device {device}, {args.precision}")
 
-    agent.connect(dm)  # its replay buffer and acting policy, as in training
-    t0 = time.perf_counter()
-    finished = dm.collect(args.collect)
-    collect_s = (time.perf_counter() - t0) / args.collect
+    # its replay buffer and acting policy (on the device), as in training
+    collect_s, finished = fill_replay(agent, dm, args.collect, device)
     lengths = [n for _, n in finished.episodes] or [args.collect]
     episode_steps = args.eval_episode_steps or max(100, int(sum(lengths) / len(lengths)))
 
-    optimizers = dict(zip(agent.active_phases, agent.configure_optimizers()))
+    optimizers = optimizers_of(agent)
+    bf16 = args.precision == "bf16"
     per_step, steps_per_run = {"collect": collect_s}, {"collect": sched.total_env_steps}
     for phase in agent.active_phases:
         cfg = getattr(sched, phase)
         batch = max(1, round(cfg.batch_size * args.batch_fraction))
-        phase_step(agent, dm, phase, batch, optimizers)  # warm-up
-        times = [phase_step(agent, dm, phase, batch, optimizers) for _ in range(args.steps)]
+        phase_step(agent, dm, phase, batch, optimizers, bf16)  # warm-up
+        times = [phase_step(agent, dm, phase, batch, optimizers, bf16) for _ in range(args.steps)]
         per_step[phase] = sum(times) / len(times) * cfg.batch_size / batch
         steps_per_run[phase] = sum(cfg.steps for n in range(1, max_epochs + 1) if cfg.runs_in(n))  # start_after, stop_after
         print(f"  {phase:12s} {per_step[phase]:8.2f} s/step (batch {cfg.batch_size}, timed at {batch}), "
@@ -126,7 +108,7 @@ def main() -> None:
                       "total_hours": round(total, 2), "seconds_per_step": {k: round(v, 4) for k, v in per_step.items()},
                       "steps_per_run": steps_per_run, "batch_fraction": args.batch_fraction,
                       "eval_episode_steps": episode_steps, "threads": torch.get_num_threads(),
-                      "device": "cpu"}))
+                      "precision": args.precision, **device_facts(device)}))
 
 
 if __name__ == "__main__":

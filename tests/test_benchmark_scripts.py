@@ -10,6 +10,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+QUICK = ["--peak-budget", "0.05"]  # a small matmul peak: these tests check the fields, not the figures
 
 
 def _last_json(args: list[str]) -> dict:
@@ -38,6 +39,76 @@ def test_step_benchmarks_time_fp32_alone_for_a_cpu_that_emulates_bf16():
                       "--skip-perceptual", "--precision", "fp32"])
     assert tok["fp32_s_per_step"] > 0 and tok["mfu_fp32"] > 0
     assert tok["bf16_s_per_step"] is None and tok["mfu_bf16"] is None and tok["fp32_perceptual_s_per_step"] is None
+
+
+def test_wm_step_times_a_configs_real_world_model_on_its_replay():
+    """``wm_step.py --config tiny``: the tiny config's world model, its batch (4 segments of
+    segment_blocks 4) drawn from a replay of real CartPole steps, counted as the presets are."""
+    result = _last_json([str(ROOT / "benchmarks" / "wm_step.py"), "--config", "tiny", "--steps", "1", *QUICK,
+                         "--precision", "fp32", "--collect", "64"])
+    assert result["config"] == "tiny" and result["env"] == "CartPole-v1" and result["collected_steps"] == 64
+    assert result["batch"] == 4 and result["blocks"] == 4 and result["tokens_per_block"] == 5  # 4 vector + 1 action
+    assert result["fp32_s_per_step"] > 0 and result["flops_per_step"] > 0 and result["mfu_fp32"] > 0
+    assert result["aten_ops_per_step"] > result["kernel_ops_per_step"] > 0 and result["sync_ops_per_step"] == 0
+    assert result["device"] == "cpu" and result["peak_gpu_memory_gb"] is None and result["bf16_s_per_step"] is None
+    # an override reaches the config: the batch from the config's schedule
+    wide = _last_json([str(ROOT / "benchmarks" / "wm_step.py"), "--config", "tiny", "--steps", "1", *QUICK, "--precision",
+                       "fp32", "--model.schedule.world_model", "{steps: 2, batch_size: 6, start_after: 0}"])
+    assert wide["batch"] == 6 and wide["flops_per_step"] > result["flops_per_step"]
+
+
+def test_controller_step_times_a_configs_real_controller_and_horizon():
+    """``controller_step.py --config tiny``: batch 4, burn-in 2 + context 2 frames, horizon 3."""
+    result = _last_json([str(ROOT / "benchmarks" / "controller_step.py"), "--config", "tiny", "--steps", "1", *QUICK,
+                         "--precision", "fp32"])
+    assert result["config"] == "tiny" and result["preset"] is None and result["batch"] == 4
+    assert result["horizon"] == 3 and result["burn_in"] == 2 and result["frames_per_segment"] == 4
+    assert result["fp32_s_per_step"] > 0 and result["flops_per_step"] > 0 and result["sync_ops_per_step"] == 0
+    assert set(result["fp32_share"]) == {"tokenize", "imagine_wm"}
+    longer = _last_json([str(ROOT / "benchmarks" / "controller_step.py"), "--config", "tiny", "--steps", "1", *QUICK,
+                         "--precision", "fp32", "--horizon", "6"])
+    assert longer["horizon"] == 6 and longer["flops_per_step"] > result["flops_per_step"]
+
+
+def test_tokenizer_step_skips_a_config_without_images_and_times_one_with_them():
+    """``tokenizer_step.py --config tiny``: CartPole has no image, so no tokenizer trains: a
+    skipped JSON and exit 0; on Breakout frames the tiny tokenizer's real step is timed."""
+    skipped = _last_json([str(ROOT / "benchmarks" / "tokenizer_step.py"), "--config", "tiny", "--steps", "1", *QUICK])
+    assert skipped["skipped"] is True and "no image observation" in skipped["reason"] and skipped["config"] == "tiny"
+    pytest.importorskip("ale_py")
+    result = _last_json([str(ROOT / "benchmarks" / "tokenizer_step.py"), "--config", "tiny", "--steps", "1", *QUICK,
+                         "--precision", "fp32", "--data.env.id", "Breakout"])
+    assert result["skipped"] is False and result["env"] == "Breakout" and result["batch"] == 4
+    assert result["fp32_s_per_step"] > 0 and result["flops_per_step"] > 0 and result["mfu_fp32"] > 0
+    assert result["aten_ops_per_step"] > 0 and result["perceptual"] is False
+
+
+def test_step_benchmarks_refuse_cuda_without_a_gpu():
+    """Nothing measured on the CPU is reported for a GPU: ``--device cuda`` without one fails, naming why."""
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is here")
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "wm_step.py"), "--benchmark", "dmc", "--batch",
+                          "1", "--device", "cuda"], capture_output=True, text=True, timeout=600,
+                         env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    assert out.returncode != 0 and "no CUDA device" in out.stderr
+
+
+def test_op_counter_counts_only_device_syncs_on_a_gpu():
+    """On a GPU a CPU tensor's ``.item()`` waits for nothing; on the CPU every read-back counts
+    (as the CPU benchmarks always have). A copy that stays on the host is no device sync."""
+    measure = _script("_measure")
+    x = torch.ones(3)
+
+    def step():
+        x.sum().item()
+        x.clone().cpu()
+
+    with measure.OpCounter("cpu") as cpu:
+        step()
+    assert cpu.sync_ops == 1 and cpu.sync_names == {"_local_scalar_dense": 1}
+    with measure.OpCounter("cuda") as gpu:  # no CUDA tensor is touched: nothing to wait for
+        step()
+    assert gpu.sync_ops == 0
 
 
 def test_reward_probe_reads_a_runs_checkpoint_and_replay(fit_tiny, tiny_config, tmp_path):
