@@ -1,4 +1,4 @@
-"""Tests of the DMC proprioception environments (simulus.envs.dmc)."""
+"""Tests of the DMC environments (simulus.envs.dmc): proprioception, and pixels (image=True)."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from simulus.envs.dmc import (  # noqa: E402
     DMC_ENV_IDS,
     DMC_TASKS,
     DMCEnv,
+    default_camera,
     dmc_env_id,
     make_dmc_env,
     register_dmc_envs,
@@ -336,20 +337,33 @@ def test_render_without_gl_backend_raises_a_clear_error(mujoco_gl):
     _assert_ok(result)
 
 
-def test_rendering_with_egl_in_a_subprocess():
-    probe = _run_python(
-        """
-        from dm_control import suite
+_EGL_PROBE: list[subprocess.CompletedProcess] = []
 
-        env = suite.load("cartpole", "balance")
-        env.reset()
-        assert env.physics.render(16, 16, camera_id=0).shape == (16, 16, 3)
-        print("OK")
-        """,
-        mujoco_gl="egl",
-    )
+
+def _skip_without_egl() -> None:
+    """Skip (once probed, for every caller) where dm_control cannot render under MUJOCO_GL=egl."""
+    if not _EGL_PROBE:
+        _EGL_PROBE.append(_run_python(
+            """
+            import os
+            from dm_control import suite
+
+            env = suite.load("cartpole", "balance")
+            env.reset()
+            assert env.physics.render(16, 16, camera_id=0).shape == (16, 16, 3)
+            print("OK")
+            os._exit(0)
+            """,
+            mujoco_gl="egl",
+        ))
+    probe = _EGL_PROBE[0]
     if probe.returncode != 0:
-        pytest.skip(f"EGL rendering is unavailable on this machine: {probe.stderr.strip().splitlines()[-1:]}")
+        pytest.skip(f"EGL rendering is unavailable on this machine (MUJOCO_GL=egl; Debian: libegl1, "
+                    f"libgl1-mesa-dri): {probe.stderr.strip().splitlines()[-1:]}")
+
+
+def test_rendering_with_egl_in_a_subprocess():
+    _skip_without_egl()
     result = _run_python(
         """
         import warnings
@@ -375,3 +389,99 @@ def test_rendering_with_egl_in_a_subprocess():
         mujoco_gl="egl",
     )
     _assert_ok(result)
+
+
+# --- pixels: image=True, the frame renderer ------------------------------------------------------
+
+
+def test_dreamerv3_cameras():
+    # DreamerV3's embodied/envs/dmc.py: DEFAULT_CAMERAS = dict(quadruped=2, rodent=4), else camera 0
+    assert {task: default_camera(task) for task in ("cartpole-balance", "walker-walk", "reacher-easy")} == {
+        "cartpole-balance": 0, "walker-walk": 0, "reacher-easy": 0}
+    assert make_dmc_env("cartpole-balance", seed=0).camera_id == 0
+
+
+def test_an_env_must_observe_something():
+    with pytest.raises(ValueError, match="must observe something"):
+        make_dmc_env("cartpole-balance", image=False, proprio=False)
+
+
+def test_image_observations_need_a_gl_backend():
+    result = _run_python(
+        """
+        from simulus.envs.dmc import make_dmc_env
+
+        try:
+            make_dmc_env("cartpole-balance", seed=0, image=True, proprio=False)
+        except RuntimeError as exc:
+            message = str(exc)
+        else:
+            raise AssertionError("an image env was built without a GL backend")
+        assert "MUJOCO_GL=egl" in message and "image=True" in message, message
+        print("OK")
+        """,
+        mujoco_gl="disabled",
+    )
+    _assert_ok(result)
+
+
+def test_frame_renderer_gives_dm_control_s_frames_byte_for_byte():
+    """The pixel env's observation is what ``physics.render(64, 64, camera_id=0)`` (DreamerV3's
+    DMC-vision observation) gives for the same state, over random-action steps from a reset, after
+    a reset, and after an env state restored as a checkpoint resumes it. One process renders with
+    one shadow-map size only: llvmpipe contexts of other sizes change each other's frames."""
+    _skip_without_egl()
+    result = _run_python(
+        """
+        import os
+
+        import gymnasium as gym
+        import numpy as np
+        from simulus.envs.dmc import FrameRenderer, make_dmc_env
+        from simulus.envs.state import capture_env_state, restore_env_state
+
+        env = make_dmc_env("cartpole-balance", seed=3, image=True, proprio=False)
+        assert list(env.observation_space.spaces) == ["image"]
+        assert env.observation_space["image"].shape == (64, 64, 3)
+        assert env.observation_space["image"].dtype == np.uint8
+        physics = env.unwrapped.dm_env.physics
+        obs, _ = env.reset(seed=4)
+        assert env.observation_space.contains(obs) and set(obs) == {"image"}
+        rng = np.random.default_rng(0)
+        frames = [obs["image"]]
+        for _ in range(12):
+            obs, _, _, _, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+            frames.append(obs["image"])
+            np.testing.assert_array_equal(obs["image"], physics.render(64, 64, camera_id=0))
+        assert len({f.tobytes() for f in frames}) > 10, "the frames do not move"
+        # a second renderer of the same physics, made after dm_control's context, agrees too
+        other = FrameRenderer(physics, 64, 64, camera_id=0)
+        np.testing.assert_array_equal(other.render(), physics.render(64, 64, camera_id=0))
+        other.close()
+        # the model's settings are as they were (dm_control's own renders still work at 640x480)
+        assert physics.render(480, 640, camera_id=0).shape == (480, 640, 3)
+        # an env state restored (exact resume) renders the same frame in a fresh env
+        saved = capture_env_state(env)
+        step = env.step(np.zeros(1, np.float32))[0]["image"]
+        fresh = gym.make(env.spec)
+        fresh.reset(seed=9)
+        restore_env_state(fresh, saved)
+        np.testing.assert_array_equal(fresh.step(np.zeros(1, np.float32))[0]["image"], step)
+        # image and proprioception together
+        both = make_dmc_env("cartpole-balance", seed=0, image=True)
+        obs, _ = both.reset()
+        assert list(obs) == ["image", "vector"] and obs["vector"].shape == (5,)
+        for e in (env, fresh, both):
+            e.close()
+        print("OK")
+        os._exit(0)  # dm_control's render contexts free themselves through a thread pool shut down at exit
+        """,
+        mujoco_gl="egl",
+    )
+    _assert_ok(result)
+
+
+def test_pixel_env_spec_round_trip_keeps_the_image_arguments():
+    env = make_dmc_env("cartpole-balance", seed=0, proprio=True, image=False, shadow_size=512, camera_id=1)
+    clone = gym.make(env.spec)
+    assert (clone.image, clone.proprio, clone.shadow_size, clone.camera_id) == (False, True, 512, 1)

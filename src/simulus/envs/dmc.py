@@ -1,4 +1,4 @@
-"""DeepMind Control Suite proprioception tasks as gymnasium environments.
+"""DeepMind Control Suite tasks as gymnasium environments, from proprioception or from pixels.
 
 Protocol (SPEC section 8, "DMC proprioception 500K"):
 
@@ -13,6 +13,14 @@ Protocol (SPEC section 8, "DMC proprioception 500K"):
 * episodes never terminate (``terminated`` is always ``False``); they are
   truncated after ``time_limit`` control steps (1000 by default, i.e. 500 agent
   steps with action repeat 2).
+
+From pixels (DreamerV3's ``dmc_vision``: ``embodied/envs/dmc.py`` with ``proprio: False``,
+``size: [64, 64]``, action repeat 2; camera 2 for quadruped, 0 for every other domain):
+``image=True, proprio=False`` observes only ``{"image": (64, 64, 3) uint8}``, the frame of
+camera :func:`default_camera` rendered at its native size after every reset and step
+(:class:`FrameRenderer`: byte for byte dm_control's ``physics.render``, without its per-frame
+setup and at a 64x64 offscreen buffer instead of the model's 640x480). ``image=True`` alone
+keeps the ``vector`` beside the frame.
 
 Gymnasium ids: every task is registered as ``DMC/<domain>-<task>-v0`` (for
 example ``DMC/walker-run-v0``) with the protocol's keyword arguments, when this
@@ -29,7 +37,12 @@ already set it) *before* ``dm_control`` is imported. With the installed
 without any OpenGL library (no EGL/OSMesa needed on headless machines); training
 never renders. To render frames (``render_mode="rgb_array"``), export
 ``MUJOCO_GL=egl`` (or ``osmesa``) before the process starts: dm_control reads
-the variable once, when it is first imported.
+the variable once, when it is first imported. ``image=True`` needs it too; an env
+built with it renders its first frame in ``__init__``, so a missing backend fails there.
+On a machine without a GPU, ``egl`` runs Mesa's software rasterizer (llvmpipe), where the
+cost of a frame is almost all the shadow map (the model's ``vis.quality.shadowsize``,
+2048x2048 for cartpole): ``shadow_size`` trades it for speed
+(``benchmarks/render_fps.py`` measures both).
 """
 
 from __future__ import annotations
@@ -48,6 +61,8 @@ __all__ = [
     "DMC_NAMESPACE",
     "DMC_TASKS",
     "DMCEnv",
+    "FrameRenderer",
+    "default_camera",
     "dmc_env_id",
     "make_dmc_env",
     "register_dmc_envs",
@@ -86,11 +101,22 @@ DMC_ENV_IDS: tuple[str, ...] = tuple(f"{DMC_NAMESPACE}/{task}-v0" for task in DM
 _ENTRY_POINT = f"{__name__}:DMCEnv"
 
 _RENDER_HELP = (
-    "DMCEnv.render() needs an OpenGL backend: export MUJOCO_GL=egl (GPU or headless EGL) or "
-    "MUJOCO_GL=osmesa (CPU software rendering) before the process starts; dm_control reads "
-    "MUJOCO_GL once, when it is first imported, so setting it later has no effect. simulus "
-    "defaults to MUJOCO_GL=disabled because training does not need rendering."
+    "DMC frames (DMCEnv.render(), image=True observations) need an OpenGL backend: export "
+    "MUJOCO_GL=egl (GPU or headless EGL) or MUJOCO_GL=osmesa (CPU software rendering) before the "
+    "process starts; dm_control and mujoco read MUJOCO_GL once, when they are first imported, so "
+    "setting it later has no effect. simulus defaults to MUJOCO_GL=disabled because training does "
+    "not need rendering unless it observes pixels."
 )
+
+
+#: Cameras of DreamerV3's DMC protocol where it is not camera 0 (``DMC.DEFAULT_CAMERAS`` in
+#: ``embodied/envs/dmc.py`` of github.com/danijar/dreamerv3).
+DEFAULT_CAMERAS: dict[str, int] = {"quadruped": 2}
+
+
+def default_camera(task: str) -> int:
+    """The camera DreamerV3 renders ``task`` with: 2 for quadruped, else 0."""
+    return DEFAULT_CAMERAS.get(_split_task(task)[0], 0)
 
 
 def _squash(text: str) -> str:
@@ -205,8 +231,82 @@ def _flatten_observation(observation: "OrderedDict[str, Any]") -> np.ndarray:
     ).astype(np.float32)
 
 
+class FrameRenderer:
+    """One offscreen MuJoCo renderer for one dm_control ``physics``, reused for every frame.
+
+    ``render()`` returns the ``(height, width, 3)`` uint8 frame of ``camera_id`` for the
+    physics' current state: the same scene, lighting, shadow map and 4x multisampling as
+    ``physics.render(height, width, camera_id=camera_id)``, and the same bytes (tests/test_dmc.py),
+    without dm_control's per-call camera and scene setup. The GL context, scene and offscreen
+    buffer are made once, the buffer at the frame's size (dm_control's is the model's
+    ``offwidth x offheight``, 640x480 for the suite's models). ``shadow_size`` replaces the model's
+    shadow-map size (``vis.quality.shadowsize``); ``0`` turns shadows off. Under software GL
+    the shadow map is most of a frame's cost, and another size changes the frame (shadow edges).
+    The model's own settings are left as they were. Keep to one shadow size a process: under
+    llvmpipe, a dm_control context rendered other frames (its shadows as of the other size) once a
+    renderer with another size had rendered in the same process (benchmarks/render_fps.py times
+    each path in a process of its own for that reason).
+    """
+
+    def __init__(self, physics, height: int, width: int, camera_id: int | str = 0,
+                 shadow_size: int | None = None) -> None:
+        import mujoco
+
+        height, width = int(height), int(width)
+        model = physics.model.ptr
+        if isinstance(camera_id, str):
+            found = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera_id)
+            if found < 0:
+                raise ValueError(f"the model has no camera named {camera_id!r}")
+            camera_id = found
+        if not -1 <= int(camera_id) < model.ncam:
+            raise ValueError(f"camera_id {camera_id} is out of range [-1, {model.ncam})")
+        if shadow_size is not None and int(shadow_size) < 0:
+            raise ValueError(f"shadow_size must be >= 0 (0: no shadows), got {shadow_size}")
+        from mujoco.rendering.classic import gl_context
+
+        if getattr(gl_context, "GLContext", None) is None:  # MUJOCO_GL=disabled
+            raise RuntimeError(f"{_RENDER_HELP} (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r})")
+        self.physics, self.height, self.width = physics, height, width
+        self.camera_id, self.shadow_size = int(camera_id), shadow_size
+        vis = model.vis
+        saved = (vis.global_.offwidth, vis.global_.offheight, vis.quality.shadowsize)
+        # the context reads these once, when it is made: the offscreen buffer at the frame's size
+        vis.global_.offwidth, vis.global_.offheight = width, height
+        if shadow_size is not None:
+            vis.quality.shadowsize = int(shadow_size)
+        try:
+            self._renderer = mujoco.Renderer(model, height=height, width=width)
+        except Exception as exc:
+            raise RuntimeError(f"{_RENDER_HELP} (making a {width}x{height} renderer failed with "
+                               f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc})") from exc
+        finally:
+            vis.global_.offwidth, vis.global_.offheight, vis.quality.shadowsize = saved
+        if shadow_size == 0:
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        self._camera = mujoco.MjvCamera()
+        if self.camera_id == -1:
+            mujoco.mjv_defaultFreeCamera(model, self._camera)
+        else:
+            self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+            self._camera.fixedcamid = self.camera_id
+
+    def render(self) -> np.ndarray:
+        """The frame of the physics' current state, a new ``(height, width, 3)`` uint8 array."""
+        if self._renderer is None:
+            raise RuntimeError("FrameRenderer.render() after close()")
+        self._renderer.update_scene(self.physics.data.ptr, camera=self._camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        """Free the GL context (idempotent)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
 class DMCEnv(gym.Env):
-    """A DMC task with action repeat, a flat vector observation and a time limit.
+    """A DMC task with action repeat, a flat vector and / or image observation and a time limit.
 
     Use :func:`make_dmc_env` (or ``gym.make("DMC/walker-run-v0")``) to build
     one. The underlying dm_control environment is loaded with an infinite time
@@ -217,9 +317,14 @@ class DMCEnv(gym.Env):
     ``info`` holds ``"control_steps"``, the number of control (physics-control)
     steps taken in the current episode.
 
-    Rendering: with ``render_mode="rgb_array"``, :meth:`render` returns the
-    ``(render_height, render_width, 3)`` uint8 frame of camera ``camera_id``.
-    It needs ``MUJOCO_GL=egl`` (or ``osmesa``) exported before the process
+    Observation: ``{"vector": ...}`` (``proprio=True``, the default), ``{"image": ...}``
+    (``image=True, proprio=False``: the benchmark from pixels) or both. The image is the
+    ``(render_height, render_width, 3)`` uint8 frame of camera ``camera_id`` (``None``:
+    :func:`default_camera`) after the reset or the step's last control step, from one
+    :class:`FrameRenderer` kept for the env's life (``shadow_size`` as there).
+
+    Rendering: with ``render_mode="rgb_array"``, :meth:`render` returns the same
+    frame. Both need ``MUJOCO_GL=egl`` (or ``osmesa``) exported before the process
     starts. ``metadata["render_fps"]`` is set per instance to
     ``1 / (control timestep * action_repeat)``, one frame per agent step.
     """
@@ -237,9 +342,14 @@ class DMCEnv(gym.Env):
         render_mode: str | None = None,
         render_height: int = 64,
         render_width: int = 64,
-        camera_id: int | str = 0,
+        camera_id: int | str | None = None,
+        image: bool = False,
+        proprio: bool = True,
+        shadow_size: int | None = None,
     ) -> None:
         domain, name = _split_task(task)
+        if not (image or proprio):
+            raise ValueError("a DMC env must observe something: image=True, proprio=True or both")
         if action_repeat < 1:
             raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
         if time_limit < 1:
@@ -257,7 +367,9 @@ class DMCEnv(gym.Env):
         self.render_mode = render_mode
         self.render_height = int(render_height)
         self.render_width = int(render_width)
-        self.camera_id = camera_id
+        self.camera_id = default_camera(task) if camera_id is None else camera_id
+        self.image, self.proprio = bool(image), bool(proprio)
+        self.shadow_size = shadow_size
         self._env = suite.load(
             domain,
             name,
@@ -269,9 +381,17 @@ class DMCEnv(gym.Env):
         }
 
         obs_dim = sum(int(np.prod(spec.shape)) for spec in self._env.observation_spec().values())
-        self.observation_space = spaces.Dict(
-            OrderedDict(vector=spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32))
-        )
+        entries: OrderedDict[str, spaces.Space] = OrderedDict()
+        if self.image:
+            entries["image"] = spaces.Box(0, 255, (self.render_height, self.render_width, 3), np.uint8)
+        if self.proprio:
+            entries["vector"] = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.observation_space = spaces.Dict(entries)
+        self._renderer: FrameRenderer | None = None
+        if self.image:
+            self._renderer = FrameRenderer(self._env.physics, self.render_height, self.render_width,
+                                           self.camera_id, shadow_size)
+            self._renderer.render()  # fails here, not in the first step, where GL cannot render
         action_spec = self._env.action_spec()
         self._action_low = np.broadcast_to(action_spec.minimum, action_spec.shape).astype(np.float64)
         self._action_high = np.broadcast_to(action_spec.maximum, action_spec.shape).astype(np.float64)
@@ -290,6 +410,14 @@ class DMCEnv(gym.Env):
         """Number of agent steps in a full episode: ``ceil(time_limit / action_repeat)``."""
         return -(-self.time_limit // self.action_repeat)
 
+    def _observation(self, time_step) -> dict[str, np.ndarray]:
+        obs: dict[str, np.ndarray] = {}
+        if self.image:
+            obs["image"] = self._renderer.render()
+        if self.proprio:
+            obs["vector"] = _flatten_observation(time_step.observation)
+        return obs
+
     def _to_env_action(self, action: np.ndarray) -> np.ndarray:
         """Clip an agent action to ``[-1, 1]`` and map it onto the task's bounds."""
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(self.action_space.shape), -1.0, 1.0)
@@ -307,7 +435,7 @@ class DMCEnv(gym.Env):
         time_step = self._env.reset()
         self._control_steps = 0
         self._needs_reset = False
-        return {"vector": _flatten_observation(time_step.observation)}, {"control_steps": 0}
+        return self._observation(time_step), {"control_steps": 0}
 
     def step(
         self, action: np.ndarray
@@ -330,8 +458,7 @@ class DMCEnv(gym.Env):
                 break
         truncated = truncated or self._control_steps >= self.time_limit
         self._needs_reset = truncated
-        obs = {"vector": _flatten_observation(time_step.observation)}
-        return obs, reward, False, truncated, {"control_steps": self._control_steps}
+        return self._observation(time_step), reward, False, truncated, {"control_steps": self._control_steps}
 
     def render(self) -> np.ndarray | None:
         """The current frame as an ``(render_height, render_width, 3)`` uint8 array.
@@ -350,20 +477,16 @@ class DMCEnv(gym.Env):
                 "render_mode='rgb_array' to get frames."
             )
             return None
-        try:
-            frame = self._env.physics.render(
-                height=self.render_height, width=self.render_width, camera_id=self.camera_id
-            )
-        except ValueError:  # a bad camera_id or size: not a backend problem
-            raise
-        except Exception as exc:  # MUJOCO_GL=disabled: "No OpenGL rendering backend is available."
-            raise RuntimeError(
-                f"{_RENDER_HELP} (rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc})"
-            ) from exc
-        return np.asarray(frame, dtype=np.uint8)
+        if self._renderer is None:  # made on first use: ValueError for a bad camera, RuntimeError for GL
+            self._renderer = FrameRenderer(self._env.physics, self.render_height, self.render_width,
+                                           self.camera_id, self.shadow_size)
+        return self._renderer.render()
 
     def close(self) -> None:
-        """Release the dm_control environment."""
+        """Release the renderer and the dm_control environment."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         self._env.close()
 
 
@@ -393,8 +516,8 @@ def make_dmc_env(
             with the default action repeat).
         render_mode: ``None`` (training) or ``"rgb_array"``; rendering needs
             ``MUJOCO_GL=egl`` (or ``osmesa``) exported before the process starts.
-        **kwargs: further :class:`DMCEnv` arguments (``render_height``,
-            ``render_width``, ``camera_id``).
+        **kwargs: further :class:`DMCEnv` arguments (``image``, ``proprio``,
+            ``render_height``, ``render_width``, ``camera_id``, ``shadow_size``).
 
     Returns:
         A :class:`DMCEnv` with a ``Dict(vector=Box(-inf, inf, (n,), float32))``
