@@ -4,6 +4,11 @@ base, and a short smoke fit of each task so that a config that breaks is caught 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import textwrap
+from functools import lru_cache
 from pathlib import Path
 
 import pytest
@@ -13,7 +18,13 @@ from simulus.cli import SimulusCLI, expand_config_args, load_config_file
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITE = ROOT / "configs" / "suite"
-TASKS = ("cartpole", "dmc_cartpole_balance", "minigrid_empty_6x6", "cartpole_pixels")
+TASKS = ("cartpole", "dmc_cartpole_balance", "minigrid_empty_6x6", "cartpole_pixels", "dmc_cartpole_balance_pixels")
+# Tasks whose env renders MuJoCo frames: built in a subprocess under MUJOCO_GL=egl (scripts/test.sh
+# exports MUJOCO_GL=disabled, and dm_control reads it once, on import).
+RENDERS = {"dmc_cartpole_balance_pixels"}
+# Kind files (configs/suite/kinds/): what a kind of task sets beyond the base, named by a task
+# after it (``_base_: [base.yaml, kinds/<kind>.yaml]``).
+KINDS = tuple(sorted(p.stem for p in (SUITE / "kinds").glob("*.yaml")))
 
 # What a task's own file may set: its environment, its budget, and what the paper's
 # benchmark configs already vary per benchmark (SPEC 1 table).
@@ -67,20 +78,64 @@ def test_base_errors_name_the_file(tmp_path):
 @pytest.mark.parametrize("task", TASKS)
 def test_task_files_set_only_what_their_environment_dictates(task):
     own = yaml.safe_load((SUITE / f"{task}.yaml").read_text())
-    assert own.pop("_base_") == "base.yaml"
+    bases = own.pop("_base_")
+    assert bases == "base.yaml" or (bases[0] == "base.yaml" and len(bases) == 2
+                                    and bases[1] in [f"kinds/{k}.yaml" for k in KINDS]), bases
     extra = [".".join(leaf) for leaf in _leaves(own) if leaf not in PER_TASK]
     assert not extra, f"{task}.yaml sets {extra}: shared settings belong in configs/suite/base.yaml"
 
 
+@pytest.mark.parametrize("kind", KINDS)
+def test_kind_files_set_only_what_the_benchmarks_vary(kind):
+    own = yaml.safe_load((SUITE / "kinds" / f"{kind}.yaml").read_text())
+    assert "_base_" not in own, "a kind file is named after base.yaml by its tasks; it extends nothing"
+    extra = [".".join(leaf) for leaf in _leaves(own) if leaf not in PER_TASK or leaf == ("data", "env")]
+    assert not extra, f"kinds/{kind}.yaml sets {extra}: shared settings belong in base.yaml, the env in a task file"
+    assert any(f"kinds/{kind}.yaml" in (SUITE / f"{t}.yaml").read_text() for t in TASKS), f"no task uses {kind}"
+
+
+@lru_cache(maxsize=1)
+def _egl_problem() -> str | None:
+    """None where dm_control renders under MUJOCO_GL=egl, else the error's last line."""
+    code = ("import os\nfrom dm_control import suite\nenv = suite.load('cartpole', 'balance')\nenv.reset()\n"
+            "assert env.physics.render(16, 16, camera_id=0).shape == (16, 16, 3)\nos._exit(0)\n")
+    probe = subprocess.run([sys.executable, "-c", code], env={**os.environ, "MUJOCO_GL": "egl"},
+                           capture_output=True, text=True, timeout=120)
+    return None if probe.returncode == 0 else (probe.stderr.strip().splitlines() or ["?"])[-1]
+
+
+def _needs_egl(task: str) -> dict[str, str]:
+    """The environment a task's subprocess runs in: MUJOCO_GL=egl for a task that renders (skips
+    where EGL cannot render), nothing for the others."""
+    if task not in RENDERS:
+        return {}
+    pytest.importorskip("dm_control")
+    problem = _egl_problem()
+    if problem:
+        pytest.skip(f"{task} renders MuJoCo frames and MUJOCO_GL=egl cannot render here (Debian: libegl1, "
+                    f"libgl1-mesa-dri): {problem}")
+    return {**os.environ, "MUJOCO_GL": "egl", "PYTHONWARNINGS": "ignore"}
+
+
 @pytest.mark.parametrize("task", TASKS)
 def test_task_configs_parse_and_schedules_are_consistent(task):
-    cli = SimulusCLI(args=["--config", str(SUITE / f"{task}.yaml")], run=False)
-    cli.model.schedule.validate(cli.trainer.max_epochs)
-    # the budget is collected; the image task then trains on its frozen replay for a fifth more epochs,
-    # as configs/atari.yaml does (600 epochs, 500 collecting); the others end when collection does
+    # the budget is collected; the CartPole image task then trains on its frozen replay for a fifth more
+    # epochs, as configs/atari.yaml does (600 epochs, 500 collecting); the others end when collection does
     ratio = 1.2 if task == "cartpole_pixels" else 1.0
-    assert cli.trainer.max_epochs == round(ratio * cli.model.schedule.collection_epochs)
-    assert cli.model.world_model_cfg.retnet.d_model == 64  # the shared base
+    check = textwrap.dedent(f"""
+        cli.model.schedule.validate(cli.trainer.max_epochs)
+        assert cli.trainer.max_epochs == round({ratio} * cli.model.schedule.collection_epochs)
+        assert cli.model.world_model_cfg.retnet.d_model == 64  # the shared base
+        """)
+    env = _needs_egl(task)
+    if not env:
+        cli = SimulusCLI(args=["--config", str(SUITE / f"{task}.yaml")], run=False)
+        exec(check, {"cli": cli})
+        return
+    code = (f"import os\nfrom simulus.cli import SimulusCLI\n"
+            f"cli = SimulusCLI(args=['--config', {str(SUITE / f'{task}.yaml')!r}], run=False)\n{check}os._exit(0)\n")
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -93,8 +148,9 @@ def test_suite_task_smoke_fit(task, tmp_path):
     if task == "cartpole_pixels":
         pytest.importorskip("pygame")
         pytest.importorskip("cv2")
+    env = _needs_egl(task)
     epochs = 3
-    SimulusCLI(args=[
+    args = [
         "fit", "--config", str(SUITE / f"{task}.yaml"), "--trainer.default_root_dir", str(tmp_path),
         "--trainer.max_epochs", str(epochs), "--trainer.enable_progress_bar", "false",
         "--trainer.logger", "false",
@@ -107,6 +163,12 @@ def test_suite_task_smoke_fit(task, tmp_path):
         "--model.world_model.segment_blocks", "4",
         "--trainer.callbacks", "[{class_path: simulus.evaluation.callback.EvaluationCallback, init_args: "
         "{every_n_epochs: 3, episodes: 2, final_episodes: 2, num_envs: 2, max_episode_steps: 30}}]",
-    ])
+    ]
+    if env:  # a fresh process, where dm_control first reads MUJOCO_GL=egl
+        proc = subprocess.run([sys.executable, "-m", "simulus.cli", *args], env=env, capture_output=True, text=True,
+                              timeout=600)
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    else:
+        SimulusCLI(args=args)
     result = json.loads((tmp_path / "results.json").read_text())
     assert result["env_steps"] == 40 * epochs and len(result["final_returns"]) == 2
