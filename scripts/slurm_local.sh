@@ -162,7 +162,9 @@ start() {
     write_config
     start_munge
     if ! pid_of "$DIR/slurmctld.pid" >/dev/null; then
-        slurmctld -f "$CONF" -i   # -i: ignore (reset) saved state of an earlier run of this cluster
+        # -c: clear the state an earlier run of this cluster saved (its jobs, and the node's state: a
+        # recovered "idle" would show before slurmd has registered the node's CPUs)
+        slurmctld -f "$CONF" -c
     fi
     if ! pid_of "$DIR/slurmd.pid" >/dev/null; then
         slurmd -f "$CONF" -N "$(hostname -s)"
