@@ -19,6 +19,16 @@ env_steps, final_mean_return, goal, met, wall_s, curve}``, with ``curve`` as
 ``[[env_steps, mean_eval_return], ...]``. ``env_steps`` count environment steps
 as the task's field does: DMC counts physics-control steps (2 per agent step with
 action repeat 2).
+
+A task with a published baseline (``dmc_cartpole_balance_pixels``: DreamerV3's 10 DMC-vision
+seeds, ``dmc_vision/dreamerv3_curves.json`` under ``--baselines``) draws its seeds' curves in
+the figure (thin grey), their mean (bold) and range (shaded), on the same env-step axis, and its
+rows add ``first_reaches``: for each of the task's marks (DreamerV3's means at 50K and 100K env
+steps, 591 and 945) the env steps of the first evaluation, the final one included, whose mean
+return reaches it, or null. The table says where DreamerV3's seeds first reach them.
+
+A task that renders MuJoCo frames (``mujoco_gl``) trains under ``MUJOCO_GL=egl`` unless the
+environment names another backend than ``disabled``.
 """
 
 from __future__ import annotations
@@ -35,6 +45,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# where a task's published baseline curves are looked for, first to last (--baselines puts its
+# directory first): the package's baselines, then the project's shared copy of the published data
+BASELINE_DIRS = (ROOT / "src" / "simulus" / "evaluation" / "baselines", Path("/work/shared/data/baselines"))
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """A published method's per-seed curves for one task: ``file`` (relative to a baselines
+    directory) maps task -> list of ``{seed, env_steps, score}``, env steps counted as the
+    task counts them."""
+    method: str
+    file: str
+    task: str
 
 
 @dataclass(frozen=True)
@@ -45,6 +68,9 @@ class Task:
     budget_env_steps: int
     budget_minutes: int  # on the project's 2-core machine
     steps_per_agent_step: int = 1  # env steps the field counts per agent step
+    baseline: Baseline | None = None  # drawn beside the task's curves
+    marks: tuple[float, ...] = ()  # returns whose first reaching (env steps) the rows report
+    mujoco_gl: str | None = None  # the GL backend the task's frames need
 
     @property
     def config(self) -> Path:
@@ -57,7 +83,49 @@ TASKS = {t.name: t for t in (
          steps_per_agent_step=2),
     Task("minigrid_empty_6x6", "2D categorical grid + categorical, discrete actions", 0.85, 20_000, 20),
     Task("cartpole_pixels", "images: VQ-VAE, image tokens, WM and controller on them", 200.0, 50_000, 60),
+    Task("dmc_cartpole_balance_pixels", "MuJoCo renders only, continuous actions: DreamerV3's DMC-vision protocol",
+         700.0, 100_000, 180, steps_per_agent_step=2,
+         baseline=Baseline("DreamerV3", "dmc_vision/dreamerv3_curves.json", "cartpole-balance"),
+         marks=(591.0, 945.0),  # DreamerV3's 10-seed means at 50K and 100K env steps
+         mujoco_gl="egl"),
 )}
+
+
+def mujoco_gl(task: Task, given: str | None) -> str:
+    """The MUJOCO_GL a task's run gets: the given one, unless it is unset or disabled for a task
+    that renders (then the task's backend); ``disabled`` for the others when unset."""
+    off = given is None or given.strip().lower() in ("", "disable", "disabled", "off", "false", "0")
+    if task.mujoco_gl and off:
+        return task.mujoco_gl
+    return "disabled" if given is None else given
+
+
+def baseline_curves(task: Task, dirs: tuple[Path, ...] = BASELINE_DIRS) -> list[dict] | None:
+    """The task's baseline seed curves ``[{seed, env_steps, score}, ...]`` from the first directory
+    of ``dirs`` holding its file, or None (no baseline, or its file found nowhere)."""
+    if task.baseline is None:
+        return None
+    for base in dirs:
+        path = Path(base) / task.baseline.file
+        if path.is_file():
+            curves = json.loads(path.read_text())[task.baseline.task]
+            return [{"seed": c["seed"], "env_steps": [float(x) for x in c["env_steps"]],
+                     "score": [float(y) for y in c["score"]]} for c in curves]
+    return None
+
+
+def first_reaches(points: list[tuple[float, float]], mark: float) -> int | None:
+    """The env steps of the first ``(env_steps, return)`` point whose return is at least ``mark``."""
+    return next((int(x) for x, y in points if y >= mark), None)
+
+
+def baseline_band(curves: list[dict], up_to: float) -> tuple[list[float], list[float], list[float], list[float]]:
+    """The env steps the seeds share up to ``up_to``, and the seeds' mean, min and max there."""
+    shared = sorted(set.intersection(*(set(c["env_steps"]) for c in curves)))
+    xs = [x for x in shared if x <= up_to]
+    at = [dict(zip(c["env_steps"], c["score"])) for c in curves]
+    cols = [[a[x] for a in at] for x in xs]
+    return xs, [sum(c) / len(c) for c in cols], [min(c) for c in cols], [max(c) for c in cols]
 
 
 def run_dir(root: Path, task: str, seed: int) -> Path:
@@ -75,7 +143,7 @@ def train(task: Task, seed: int, root: Path, passthrough: list[str], threads: in
         print(f"{task.name} seed {seed}: moved the previous run to {aside}", flush=True)
     cmd = [sys.executable, "-m", "simulus.cli", "fit", "--config", str(task.config), "--seed_everything", str(seed),
            "--trainer.default_root_dir", str(out), "--trainer.enable_progress_bar", "false", *passthrough]
-    env = {**os.environ, "PYTHONWARNINGS": "ignore", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "disabled"),
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "MUJOCO_GL": mujoco_gl(task, os.environ.get("MUJOCO_GL")),
            "SDL_VIDEODRIVER": os.environ.get("SDL_VIDEODRIVER", "dummy")}
     if threads:
         env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
@@ -101,13 +169,17 @@ def row_of(task: Task, seed: int, root: Path) -> dict | None:
     scale = task.steps_per_agent_step
     wall = out / "wall_s.txt"
     final = float(result["final_mean_return"])
-    return {"task": task.name, "seed": seed, "env_steps": int(result["env_steps"]) * scale,
-            "final_mean_return": round(final, 3), "goal": task.goal, "met": final >= task.goal,
-            "wall_s": float(wall.read_text()) if wall.exists() else round(float(result.get("wall_time_s", 0.0)), 1),
-            "curve": [[int(e["env_steps"]) * scale, round(float(e["mean_return"]), 3)] for e in result["eval_curve"]],
-            # for the figure only (not printed): where each evaluation and the final one fall in epochs
-            "_eval_epochs": [int(e.get("epoch", 0)) for e in result["eval_curve"]],
-            "_max_epochs": (result.get("config") or {}).get("trainer", {}).get("max_epochs")}
+    row = {"task": task.name, "seed": seed, "env_steps": int(result["env_steps"]) * scale,
+           "final_mean_return": round(final, 3), "goal": task.goal, "met": final >= task.goal,
+           "wall_s": float(wall.read_text()) if wall.exists() else round(float(result.get("wall_time_s", 0.0)), 1),
+           "curve": [[int(e["env_steps"]) * scale, round(float(e["mean_return"]), 3)] for e in result["eval_curve"]],
+           # for the figure only (not printed): where each evaluation and the final one fall in epochs
+           "_eval_epochs": [int(e.get("epoch", 0)) for e in result["eval_curve"]],
+           "_max_epochs": (result.get("config") or {}).get("trainer", {}).get("max_epochs")}
+    if task.marks:
+        points = [(x, y) for x, y in row["curve"]] + [(row["env_steps"], final)]
+        row["first_reaches"] = {f"{m:g}": first_reaches(points, m) for m in task.marks}
+    return row
 
 
 def found_seeds(root: Path, task: str) -> list[int]:
@@ -140,7 +212,7 @@ def plot_points(row: dict) -> tuple[list[float], list[float], int]:
     return xs + [max(end, last * per_epoch)], ys, extra
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], path: Path, baseline_dirs: tuple[Path, ...] = BASELINE_DIRS) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -153,11 +225,22 @@ def plot(rows: list[dict], path: Path) -> None:
     for ax, name in zip(axes[0], names):
         task = TASKS[name]
         after = 0  # evaluations made while training on after collection, at most across seeds
+        curves = baseline_curves(task, baseline_dirs)
+        if curves:  # drawn first, under the task's own seeds
+            up_to = max([task.budget_env_steps] + [r["env_steps"] for r in rows if r["task"] == name])
+            for c in curves:
+                ax.plot([x for x in c["env_steps"] if x <= up_to], [y for x, y in zip(c["env_steps"], c["score"])
+                                                                      if x <= up_to],
+                        color="0.6", lw=0.6, alpha=0.8, zorder=1)
+            bx, mean, low, high = baseline_band(curves, up_to)
+            ax.fill_between(bx, low, high, color="0.8", alpha=0.5, zorder=0,
+                            label=f"{task.baseline.method} range ({len(curves)} seeds)")
+            ax.plot(bx, mean, color="0.25", lw=2.2, zorder=2, label=f"{task.baseline.method} mean")
         for r in (r for r in rows if r["task"] == name):
             xs, ys, extra = plot_points(r)
             after = max(after, extra)
-            (line,) = ax.plot(xs[:-1], ys[:-1], marker="o", ms=3, label=f"seed {r['seed']}")
-            ax.scatter(xs[-1:], ys[-1:], marker="*", s=90, zorder=3, color=line.get_color(), clip_on=False)
+            (line,) = ax.plot(xs[:-1], ys[:-1], marker="o", ms=3, label=f"seed {r['seed']}", zorder=3)
+            ax.scatter(xs[-1:], ys[-1:], marker="*", s=90, zorder=4, color=line.get_color(), clip_on=False)
         if after:
             end = max(r["env_steps"] for r in rows if r["task"] == name)
             ax.axvspan(end, ax.get_xlim()[1], color="0.9", zorder=0)
@@ -191,6 +274,9 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--root", default="runs/suite", help="where the runs live (default runs/suite)")
     p.add_argument("--png", default="benchmarks/results/learning_suite.png", help="the curves figure")
+    p.add_argument("--baselines", default=None,
+                   help="a directory of published curves looked in first (default: "
+                        f"{', then '.join(str(d) for d in BASELINE_DIRS)})")
     p.add_argument("--jobs", type=int, default=1, help="runs trained at the same time (default 1)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads per run (OMP_NUM_THREADS; default: torch's own for one job, the CPUs "
@@ -219,17 +305,30 @@ def main() -> None:
     # the table covers the requested tasks and seeds; the figure every seed found for those tasks
     rows = [r for task in tasks for seed in args.seeds if (r := row_of(task, seed, root)) is not None]
     all_rows = [r for task in tasks for seed in found_seeds(root, task.name) if (r := row_of(task, seed, root))]
-    print(f"{'task':<22} {'seed':>4} {'env steps':>10} {'final':>9} {'goal':>7} {'met':>4} {'wall s':>8}")
+    width = max([22] + [len(t.name) for t in tasks])
+    print(f"{'task':<{width}} {'seed':>4} {'env steps':>10} {'final':>9} {'goal':>7} {'met':>4} {'wall s':>8}")
     for r in rows:
-        print(f"{r['task']:<22} {r['seed']:>4} {r['env_steps']:>10} {r['final_mean_return']:>9.3f} "
+        print(f"{r['task']:<{width}} {r['seed']:>4} {r['env_steps']:>10} {r['final_mean_return']:>9.3f} "
               f"{r['goal']:>7g} {'yes' if r['met'] else 'no':>4} {r['wall_s']:>8.0f}")
+    baseline_dirs = ((Path(args.baselines),) if args.baselines else ()) + BASELINE_DIRS
     for task in tasks:
         mine = [r for r in rows if r["task"] == task.name]
         if mine:
             print(f"{task.name}: goal met on {sum(r['met'] for r in mine)} of {len(mine)} seeds "
                   f"(needs 2 of 3)")
+        for mark in task.marks:
+            if mine:
+                print(f"{task.name}: first reaches {mark:g} at env steps "
+                      f"{[r['first_reaches'][f'{mark:g}'] for r in mine]} (seeds {[r['seed'] for r in mine]})")
+            curves = baseline_curves(task, baseline_dirs)
+            if task.baseline and not curves:
+                print(f"  {task.baseline.method}: {task.baseline.file} is in none of "
+                      f"{[str(d) for d in baseline_dirs]} (not drawn; --baselines names a directory)")
+            if curves:
+                reached = [first_reaches(list(zip(c["env_steps"], c["score"])), mark) for c in curves]
+                print(f"  {task.baseline.method} ({len(curves)} seeds) first reaches {mark:g} at {reached}")
     if all_rows:
-        plot(all_rows, Path(args.png))
+        plot(all_rows, Path(args.png), baseline_dirs)
         print(f"curves: {args.png}")
     print(json.dumps([{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]))
 

@@ -172,3 +172,57 @@ def test_suite_task_smoke_fit(task, tmp_path):
         SimulusCLI(args=args)
     result = json.loads((tmp_path / "results.json").read_text())
     assert result["env_steps"] == 40 * epochs and len(result["final_returns"]) == 2
+
+
+def _learning_suite():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("learning_suite", ROOT / "benchmarks" / "learning_suite.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up while they are made
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_learning_suite_reads_dreamerv3_s_dmc_vision_curves_for_cartpole_balance():
+    suite = _learning_suite()
+    task = suite.TASKS["dmc_cartpole_balance_pixels"]
+    assert task.config.is_file() and task.goal == 700.0 and task.budget_env_steps == 100_000
+    curves = suite.baseline_curves(task)
+    if curves is None:
+        pytest.skip(f"{task.baseline.file} is in none of {[str(d) for d in suite.BASELINE_DIRS]}")
+    assert len(curves) == 10 and sorted(c["seed"] for c in curves) == list(range(10))
+    assert all(c["env_steps"][:2] == [10_000.0, 20_000.0] and len(c["env_steps"]) == len(c["score"]) for c in curves)
+    xs, mean, low, high = suite.baseline_band(curves, task.budget_env_steps)
+    assert xs[-1] == task.budget_env_steps and all(lo <= m <= hi for m, lo, hi in zip(mean, low, high))
+    # the task's marks are DreamerV3's means at 50K and 100K env steps
+    assert [round(mean[xs.index(x)]) for x in (50_000, 100_000)] == [round(m) for m in task.marks] == [591, 945]
+
+
+def test_learning_suite_reports_where_each_seed_first_reaches_the_marks(tmp_path):
+    suite = _learning_suite()
+    assert suite.first_reaches([(10, 1.0), (20, 5.0), (30, 4.0)], 4.5) == 20
+    assert suite.first_reaches([(10, 1.0)], 4.5) is None
+    assert suite.mujoco_gl(suite.TASKS["dmc_cartpole_balance_pixels"], "disabled") == "egl"
+    assert suite.mujoco_gl(suite.TASKS["dmc_cartpole_balance_pixels"], "osmesa") == "osmesa"
+    assert suite.mujoco_gl(suite.TASKS["dmc_cartpole_balance"], None) == "disabled"
+    run = tmp_path / "dmc_cartpole_balance_pixels" / "seed_0"
+    run.mkdir(parents=True)
+    curve = [{"epoch": e, "env_steps": e * 400, "mean_return": 10.0 * e} for e in (10, 60, 100)]
+    (run / "results.json").write_text(json.dumps({  # agent steps: the rows count env steps, 2 an agent step
+        "env_steps": 50_000, "final_mean_return": 950.0, "eval_curve": curve, "wall_time_s": 5.0,
+        "config": {"trainer": {"max_epochs": 125}}}))
+    baselines = tmp_path / "baselines"
+    (baselines / "dmc_vision").mkdir(parents=True)
+    (baselines / "dmc_vision" / "dreamerv3_curves.json").write_text(json.dumps({"cartpole-balance": [
+        {"seed": s, "env_steps": [50_000, 100_000], "score": [500.0 + s, 900.0 + s]} for s in range(3)]}))
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "learning_suite.py"), "--collect", "--tasks",
+                          "dmc_cartpole_balance_pixels", "--seeds", "0", "--root", str(tmp_path), "--png",
+                          str(tmp_path / "c.png"), "--baselines", str(baselines)],
+                         capture_output=True, text=True, check=True)
+    (row,) = json.loads(out.stdout.strip().splitlines()[-1])
+    assert row["curve"] == [[8_000, 100.0], [48_000, 600.0], [80_000, 1000.0]] and row["env_steps"] == 100_000
+    assert row["first_reaches"] == {"591": 48_000, "945": 80_000}
+    assert "DreamerV3 (3 seeds) first reaches 591 at [100000, 100000, 100000]" in out.stdout
+    assert "DreamerV3 (3 seeds) first reaches 945 at [None, None, None]" in out.stdout
+    assert (tmp_path / "c.png").is_file()
