@@ -433,3 +433,73 @@ def test_a_checkpoint_of_the_per_member_ensemble_resumes_with_its_adamw_state_st
             torch.testing.assert_close(got["state"][i][k], v, rtol=1e-6, atol=1e-8, msg=f"{i} {k}")
     with pytest.raises(ValueError, match="per-member ensemble layout"):
         module.upgrade_optimizer_state(opt_new.state_dict())  # already stacked: not the legacy counts
+
+
+def _losses_on_every_pop_call(wm, tokens, act_tok, rewards, terminated, mask):
+    """The world-model losses as first written (issue 42's reference): POP calls 0..T, the
+    observation and ensemble heads on every block, the context blocks masked out."""
+    from simulus.nn.world_model import observation_ce
+
+    b, T = mask.shape
+    pop = wm.backbone(wm.embedding(tokens, act_tok), pop="blocks", hidden=False).pop  # (B, T + 1, K_obs, d)
+    mask = mask.float()
+    obs_mask = mask.clone()
+    obs_mask[:, : wm.cfg.context] = 0
+    obs_ce = observation_ce(wm.obs_heads(pop[:, :T]), tokens)
+    latent = pop[:, 1:, -1]
+    reward_loss = wm.regression.loss(wm.reward_head(latent), rewards)
+    term = torch.nn.functional.cross_entropy(wm.termination_head(latent).flatten(0, 1), terminated.long().flatten(),
+                                             reduction="none").view(b, T)
+    ens_ce = wm._ensemble_ce(pop[:, :T].detach(), tokens, None)
+
+    def mean(v, w):
+        return (v * w).sum() / w.sum().clamp_min(1.0)
+
+    per_sample = (obs_ce * obs_mask).sum(1) / obs_mask.sum(1).clamp_min(1) + (reward_loss * mask).sum(1) / mask.sum(1)
+    logs = {"obs_loss": mean(obs_ce, obs_mask), "reward_loss": mean(reward_loss, mask),
+            "termination_loss": mean(term, mask), "ensemble_loss": mean(ens_ce, obs_mask)}
+    return sum(logs.values()), logs, per_sample
+
+
+@pytest.mark.parametrize("context", [1, 2])
+def test_losses_and_gradients_equal_those_of_every_pop_call_and_every_head(context):
+    """The world model runs POP calls 1..T and its observation heads on the blocks after the
+    context only (issue 42): what the loss discarded is no longer computed, and the loss,
+    its parts, the per-sample priorities and every gradient are those of the full computation."""
+    nets = _nets(context=context)
+    wm = nets.world_model.train()
+    tokens, act_tok, _ = _batch(nets, b=6, T=5)
+    g = torch.Generator().manual_seed(3)
+    rewards, terminated = torch.randn(6, 5, generator=g), torch.randint(0, 2, (6, 5), generator=g)
+    mask = torch.ones(6, 5)
+    mask[0, :1] = 0  # a padded first step, as the sampler gives at an episode's start
+    torch.manual_seed(7)
+    out = wm(tokens, act_tok, rewards, terminated, mask)
+    out.loss.backward()
+    grads = {n: p.grad.clone() for n, p in wm.named_parameters() if p.grad is not None}
+    wm.zero_grad(set_to_none=True)
+    torch.manual_seed(7)  # the ensemble's row draw
+    loss, logs, per_sample = _losses_on_every_pop_call(wm, tokens, act_tok, rewards, terminated, mask)
+    loss.backward()
+    torch.testing.assert_close(out.loss, loss, rtol=1e-6, atol=1e-6)
+    for key, value in logs.items():
+        torch.testing.assert_close(out.logs[key], value, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(out.per_sample_loss, per_sample, rtol=1e-6, atol=1e-6)
+    want = {n: p.grad for n, p in wm.named_parameters() if p.grad is not None}
+    assert grads.keys() == want.keys()
+    for name in want:
+        torch.testing.assert_close(grads[name], want[name], rtol=1e-5, atol=1e-7, msg=name)
+
+
+def test_pop_from_skips_the_first_block_states_and_leaves_the_rest_alone():
+    from simulus.nn.retnet import RetNet
+
+    torch.manual_seed(0)
+    net = RetNet(RetNetConfig(d_model=16, num_layers=2, num_heads=2, dropout=0.0, decay_blocks=(1, 2)), 5, 3)
+    x = torch.randn(2, 20, 16)
+    full = net(x, pop="blocks").pop  # (2, 5, 3, 16): states S_0..S_4
+    part = net(x, pop="blocks", pop_from=2).pop
+    assert part.shape == (2, 3, 3, 16)
+    torch.testing.assert_close(part, full[:, 2:], rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="pop_from"):
+        net(x, pop="blocks", pop_from=5)

@@ -386,7 +386,7 @@ class MultiScaleRetention(nn.Module):
     def forward(self, x, rot, state=None, chunk: int | None = None, tokens_per_block: int | None = None,
                 pop: tuple[int, int] | None = None, pop_on: Literal["blocks", "last"] = "blocks",
                 recurrent: bool = False, tables: DecayTables | None = None, real_out: bool = True,
-                batch: int | None = None):
+                batch: int | None = None, pop_from: int = 0):
         """x: (B, N + P K_obs, d), or the same flattened to rows (B (N + P K_obs), d) with
         ``batch`` = B (the RetNet's residual stream: its linear layers then run on rows, with
         no reshape around each; the output is in x's layout). ``rot``: x's rotary tables
@@ -394,8 +394,8 @@ class MultiScaleRetention(nn.Module):
         then, when ``pop = (P, K_obs)``, P groups of K_obs prediction tokens. The projections,
         the gate and the norm run on all of them at once; the retention splits them: the
         real tokens update the state, and group p of prediction tokens runs on block state
-        S_p (``pop_on="blocks"``: P = T + 1 states S_0..S_T) or on the final state only
-        (``"last"``: P = 1), never updating it. Returns (out (B, N + P K_obs, d), final
+        S_(pop_from + p) (``pop_on="blocks"``: P = T + 1 - pop_from states S_pop_from..S_T)
+        or on the final state only (``"last"``: P = 1), never updating it. Returns (out (B, N + P K_obs, d), final
         state); ``real_out=False``: the real tokens' outputs are not wanted (only their
         state), and ``out`` holds the prediction tokens' alone (B, P K_obs, d).
         ``tables``: the pass's decay tables, shared with the other layers."""
@@ -425,6 +425,8 @@ class MultiScaleRetention(nn.Module):
         if pop:
             if states is None:  # "last": the final state only
                 states = final[:, :, None]
+            elif pop_from:  # the block states the prediction tokens run on
+                states = states[:, :, pop_from:]
             qp, kp, vp = (t.unflatten(2, pop) for t in self._qkv(projected[1], rot_parts[1]))  # (B, H, P, K_obs, dh)
             op = retention_on_states(qp, kp, vp, self.log_eta, states, tables).flatten(2, 3)
             o = torch.cat([o, op], 2) if real_out else op
@@ -496,11 +498,12 @@ class RetNet(nn.Module):
 
     def forward(self, x: torch.Tensor, states: list[torch.Tensor] | None = None, start: int = 0,
                 pop: Literal["blocks", "last", "none"] = "blocks", chunk_tokens: int | None = None,
-                recurrent: bool = False, hidden: bool = True) -> RetNetOutput:
+                recurrent: bool = False, hidden: bool = True, pop_from: int = 0) -> RetNetOutput:
         """Run real tokens ``x`` (B, N, d) that start at absolute index ``start`` after
         ``states``. ``pop="blocks"`` (N a multiple of K) predicts for every block
-        boundary, S_0 (before x) .. S_T; ``"last"`` only after the final token, which
-        must end a block. ``hidden=False``: the real tokens' outputs are not wanted (the
+        boundary from ``pop_from`` on, S_pop_from .. S_T (S_0: before x; the world model
+        trains from 1: no loss reads S_0's predictions); ``"last"`` only after the final
+        token, which must end a block. ``hidden=False``: the real tokens' outputs are not wanted (the
         world model reads only the prediction tokens and the states), so the last layer
         computes them no further than its retention state, and ``hidden`` is None."""
         b, n, _ = x.shape
@@ -514,7 +517,9 @@ class RetNet(nn.Module):
             if pop == "blocks":
                 if start % K:
                     raise ValueError("POP over all blocks needs the input to start at a block boundary")
-                block_ids = torch.arange(first_block, first_block + n // K + 1, device=x.device)
+                if not 0 <= pop_from <= n // K:
+                    raise ValueError(f"pop_from ({pop_from}) must name one of the {n // K + 1} block states")
+                block_ids = torch.arange(first_block + pop_from, first_block + n // K + 1, device=x.device)
             else:
                 block_ids = torch.tensor([(start + n) // K], device=x.device)
             groups = (block_ids.numel(), self.obs_tokens)
@@ -527,7 +532,8 @@ class RetNet(nn.Module):
             x = torch.cat([x, self.prediction_tokens.repeat(groups[0], 1).expand(b, -1, -1)], 1)
         kw = dict(chunk=chunk_tokens or self.cfg.chunk_blocks * K, tokens_per_block=K, pop=groups,
                   pop_on="blocks" if pop == "blocks" else "last", recurrent=recurrent,
-                  tables=self.decay_tables(), batch=b)  # every layer has the same decays
+                  tables=self.decay_tables(), batch=b,  # every layer has the same decays
+                  pop_from=pop_from if pop == "blocks" else 0)
         checkpoint = self.cfg.activation_checkpointing and self.training and torch.is_grad_enabled()
         x = x.reshape(-1, x.shape[-1])  # the residual stream as rows: (B tokens, d)
         new_states = []

@@ -3,11 +3,13 @@ reward and termination heads, and the ensemble whose disagreement is the
 intrinsic reward (SPEC 3, 3b, 4).
 
 Alignment inside a training segment of ``T`` blocks (0-based, block ``t`` =
-observation ``o_t`` then action ``a_t``): POP call ``j`` (``j = 0..T``) runs on
+observation ``o_t`` then action ``a_t``): POP call ``j`` (``j = 1..T``) runs on
 the state after blocks ``0..j-1``. It predicts ``o_j`` (for ``j < T``; the
-observation loss skips ``j < context``) and, from its LAST output, the reward
-``r_(j-1)`` and termination ``d_(j-1)`` that followed action ``a_(j-1)``
-(for ``j >= 1``). Reward and termination use the same latent.
+observation loss skips ``j < context``, so the heads run on calls context..T-1 only)
+and, from its LAST output, the reward ``r_(j-1)`` and termination ``d_(j-1)`` that
+followed action ``a_(j-1)``. Reward and termination use the same latent. Call 0
+(the state before the segment) would predict only ``o_0``, a context block, and is
+not run.
 """
 
 from __future__ import annotations
@@ -295,25 +297,29 @@ class WorldModel(nn.Module):
         each ``(m, start, stop)``, and the masked means divide by the whole batch's
         ``(observation weight, step weight)``."""
         b, T = mask.shape
+        ctx = self.cfg.context
         x = self.embedding(obs_tokens, action_tokens, codebook)
-        pop = self.backbone(x, pop="blocks", hidden=False).pop  # (B, T + 1, K_obs, d)
+        # POP calls 1..T only: call 0 would predict o_0, which is context (ctx >= 1), and reads
+        # no reward. Index i of ``pop`` is call i + 1.
+        pop = self.backbone(x, pop="blocks", hidden=False, pop_from=1).pop  # (B, T, K_obs, d)
         mask = mask.float()
 
-        # Observations o_0..o_(T-1) from POP calls 0..T-1; skip the context blocks.
-        obs_mask = mask.clone()
-        obs_mask[:, : self.cfg.context] = 0
-        obs_ce = observation_ce(self.obs_heads(pop[:, :T]), obs_tokens)  # (B, T)
+        # Observations o_ctx..o_(T-1) from POP calls ctx..T-1: the heads run on the blocks the
+        # loss counts, not on the context blocks.
+        obs_mask = mask[:, ctx:]
+        targets = {k: v[:, ctx:] for k, v in obs_tokens.items()}
+        obs_ce = observation_ce(self.obs_heads(pop[:, ctx - 1:T - 1]), targets)  # (B, T - ctx)
 
         # Reward and termination of block t from the last output of POP call t + 1.
-        latent = pop[:, 1:, -1].contiguous()  # (B, T, d), copied once for both heads
+        latent = pop[:, :, -1].contiguous()  # (B, T, d), copied once for both heads
         reward_logits = self.reward_head(latent)
         reward_loss = self.regression.loss(reward_logits, rewards)
         term_logits = self.termination_head(latent).float()
         term_loss = F.cross_entropy(term_logits.flatten(0, 1), terminated.long().flatten(), reduction="none").view(b, T)
 
         # Ensemble on stop-gradient features; member m trains on its own share of the batch.
-        feats = pop[:, :T].detach()
-        ens_ce = self._ensemble_ce(feats, obs_tokens, members)
+        feats = pop[:, ctx - 1:T - 1].detach()
+        ens_ce = self._ensemble_ce(feats, targets, members)
         obs_total, step_total = (None, None) if totals is None else totals
 
         def masked_mean(v, w, total=None):
@@ -382,9 +388,7 @@ class WorldModel(nn.Module):
         sizes = [len(range(m, b, n_members)) for m in range(n_members)]
         starts = [sum(sizes[:m]) for m in range(n_members)]
         weights = mask.float()
-        obs_weights = weights.clone()
-        obs_weights[:, : self.cfg.context] = 0
-        totals = (obs_weights.sum().clamp_min(1.0), weights.sum().clamp_min(1.0))
+        totals = (weights[:, self.cfg.context:].sum().clamp_min(1.0), weights.sum().clamp_min(1.0))
         loss = torch.zeros((), device=mask.device)
         logs: dict[str, torch.Tensor] = {}
         per_sample = torch.zeros(b, device=mask.device)
@@ -416,8 +420,9 @@ class WorldModel(nn.Module):
                        codebook: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Teacher-forced (predicted reward, termination probability) of every block of real
         segments (tokens (B, T, ...)), each (B, T), as training reads them (:meth:`forward`)."""
-        pop = self.backbone(self.embedding(obs_tokens, action_tokens, codebook), pop="blocks", hidden=False).pop
-        return self.readout(pop[:, 1:, -1])
+        pop = self.backbone(self.embedding(obs_tokens, action_tokens, codebook), pop="blocks", hidden=False,
+                            pop_from=1).pop
+        return self.readout(pop[:, :, -1])
 
     # --------------------------------------------------------------- imagination
     @torch.no_grad()
