@@ -49,10 +49,11 @@ install_packages() {
 
 node_line() {
     # this machine's CPUs (nproc: what this process may use) and memory (/proc/meminfo), with
-    # slurmd -C's topology when it sees the same CPUs
+    # slurmd -C's topology when it sees the same CPUs. GNU nproc answers OMP_NUM_THREADS when it is
+    # set (the tests run at OMP_NUM_THREADS=1: a 1-CPU node, which refuses srun --ntasks 2)
     local host cpus mem_mb detected
     host="$(hostname -s)"
-    cpus="$(nproc)"
+    cpus="$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)"
     mem_mb="$(awk '/^MemTotal:/ {print int($2 / 1024)}' /proc/meminfo)"
     detected="$(slurmd -C 2>/dev/null | head -1 || true)"
     local det_cpus det_mem

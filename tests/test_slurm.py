@@ -370,8 +370,6 @@ def test_time_limit_warning_checkpoints_and_resubmits(campaign):
 # --------------------------------------------------------------------------- 4. srun: two ranks
 
 
-@pytest.mark.xfail(reason="open: srun started from the pytest worker is refused ('More processors requested than "
-                   "permitted'); the same srun from a shell or a plain Python process trains both ranks", strict=False)
 def test_srun_two_tasks_train_with_ddp_ranks_from_slurm(campaign):
     assert campaign.ddp_rc == 0, campaign.ddp_out[-4000:]
     run_dir = campaign.dirs.ddp
