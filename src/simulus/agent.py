@@ -45,6 +45,19 @@ class OptimizersConfig:
     """Controller optimiser (SPEC 1: lr 2e-4, weight decay 0.01, grad clip 3)."""
 
 
+def _upload(array: np.ndarray | torch.Tensor, device: torch.device) -> torch.Tensor:
+    """A host array on ``device``, the host not waiting for the copy: on CUDA it is copied
+    into pinned memory first (the caching host allocator keeps that block until the copy
+    is done, so the caller may reuse ``array`` at once); on the CPU it is the array itself
+    (shared, as ``torch.as_tensor`` shares it)."""
+    tensor = torch.as_tensor(array)
+    if device.type == "cpu":
+        return tensor
+    if device.type == "cuda":
+        tensor = tensor.pin_memory()
+    return tensor.to(device, non_blocking=True)
+
+
 class ActingPolicy:
     """The controller acting in ``n`` real environments at once: observations in,
     actions out, built from the tokenizer and the controller alone.
@@ -82,24 +95,28 @@ class ActingPolicy:
 
     @torch.no_grad()
     def act_batch(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Actions of ``n`` environments. On an accelerator the one wait for the device is
+        the read-back of the actions the envs need: the exploration draws are decided on
+        the host (numpy), and the observations and draws go up without the host waiting
+        (:func:`_upload`)."""
         ctrl = self.controller
         device = self.device
-        batch = {k: torch.as_tensor(np.asarray(v), device=device) for k, v in obs.items()}
+        batch = {k: _upload(np.asarray(v), device) for k, v in obs.items()}
         n = next(iter(batch.values())).shape[0]
         if self.state is None:
             self.state = ctrl.initial_state(n, device)
         self.state = ctrl.observe(self.state, self.tokenizer.encode(batch), self.tokenizer.codebook())
         index = ctrl.sample(ctrl.policy_logits(self.state), self.temperature)
         if self.epsilon:
-            explore = torch.as_tensor(self.rng.random(n) < self.epsilon, device=device)
+            explore = self.rng.random(n) < self.epsilon  # on the host: no read of a device value
             if explore.any():
                 high = ctrl.cfg.continuous_levels if ctrl.continuous else ctrl.action_spec.n
-                random = torch.as_tensor(self.rng.integers(0, high, tuple(index.shape)), device=device)
-                mask = explore.view(-1, *([1] * (index.dim() - 1)))
+                random = _upload(self.rng.integers(0, high, tuple(index.shape)), device)
+                mask = _upload(explore, device).view(-1, *([1] * (index.dim() - 1)))
                 index = torch.where(mask, random, index)
         action = ctrl.index_to_action(index)
         self.state = ctrl.feed_action(self.state, action)
-        action = action.cpu().numpy()
+        action = action.cpu().numpy()  # the read-back the envs need (the step's one host sync)
         return action.astype(np.float32) if ctrl.continuous else action.astype(np.int64)
 
     def state_dict(self) -> dict:
@@ -288,9 +305,12 @@ class SimulusAgent(pl.LightningModule):
         """A phase that takes image observations as tokens gets them from the replay buffer's
         cache (``batch["obs_tokens"]``), encoding only frames stale for this tokenizer version."""
         if phase.image_tokens and "image" in self.obs_spec:
+            # host indices and the version as a Python int: nothing here waits for the device
+            host = batch["host"]["frame_indices"] if "host" in batch else batch["frame_indices"].cpu().numpy()
+            net = self.tokenizer.net
             batch["obs_tokens"] = {"image": self.replay.cached_tokens(
-                batch["frame_indices"].cpu().numpy(), int(self.tokenizer.version),
-                lambda frames: self.tokenizer.net.encode_images(frames.to(self.device))).to(self.device)}
+                host, self.tokenizer.host_version, lambda frames: net.encode_images(_upload(frames, self.device)),
+                vocab=net.vocab_sizes["image"][0]).to(self.device)}
 
     def _log_collection(self, batch: dict) -> None:
         finished = batch["collected"]

@@ -32,15 +32,17 @@ if TYPE_CHECKING:  # annotations only: this module imports neither the agent nor
 class Replay(Protocol):
     """What the agent may do with the replay buffer (the DataModule owns it)."""
 
-    def write_priorities(self, indices: torch.Tensor, losses: torch.Tensor) -> None:
-        """Each sampled segment's world-model loss becomes its start's priority (SPEC 5)."""
+    def write_priorities(self, indices: np.ndarray, losses: torch.Tensor) -> None:
+        """Each sampled segment's world-model loss becomes its start's priority (SPEC 5);
+        ``indices`` are the host copy the batch carries (``batch["host"]["indices"]``)."""
 
     def priority_stats(self) -> dict[str, torch.Tensor]:
         """Summary statistics of the stored priorities, for logging."""
 
     def cached_tokens(self, frame_indices: np.ndarray, version: int,
-                      encode: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
-        """Image tokens of stored frames, encoded once per tokenizer version."""
+                      encode: Callable[[torch.Tensor], torch.Tensor], vocab: int | None = None) -> torch.Tensor:
+        """Image tokens of stored frames (host indices, ``batch["host"]["frame_indices"]``),
+        encoded once per tokenizer version, on the device ``encode`` returns them on."""
 
 
 def _sample_frames(dm: Any, step: "PlanStep") -> dict:
@@ -63,11 +65,13 @@ def _collect(dm: Any, step: "PlanStep") -> dict:
 
 def _after_tokenizer_step(agent: Any, batch: dict, out: "StepOutput") -> None:
     agent.tokenizer.after_update(out)  # codebook restarts, if configured
-    agent.tokenizer.version += 1  # every cached image token is stale now
+    agent.tokenizer.bump_version()  # every cached image token is stale now
 
 
 def _write_priorities(agent: Any, batch: dict, out: "StepOutput") -> None:
-    agent.replay.write_priorities(batch["indices"], out.per_sample_loss)
+    # the host copy of the segment starts (batch["indices"] is on the device: reading it waits for it)
+    indices = batch["host"]["indices"] if "host" in batch else batch["indices"]
+    agent.replay.write_priorities(indices, out.per_sample_loss)
     out.logs["priority_mean"] = agent.replay.priority_stats()["mean"]
 
 

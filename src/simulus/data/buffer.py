@@ -15,6 +15,15 @@ Priorities hold one loss per segment start; new entries get ``initial_priority``
 and :meth:`write_priorities` writes losses back to the indices a batch was
 sampled from (the batch carries them), never to "the last batch".
 
+Devices. Batches carry host (numpy) copies of their indices beside the tensors,
+``batch["host"]`` (``frame_indices``; ``indices`` for segments): Lightning moves the
+tensors to the device and leaves numpy arrays alone, so the agent reads indices
+without waiting for the device. The image-token cache lives on the device its
+encoder returns tokens on (the per-frame versions stay host numpy). Losses on a CUDA
+device are copied to pinned host memory without waiting and written when the
+priorities are next read (:meth:`flush_priorities`: the next segment sample, a
+state_dict); elsewhere they are written at once.
+
 Storage. In memory by default (and the whole buffer goes into a checkpoint). With
 ``storage=DIR`` the fields that never change once written (observations, actions,
 rewards, flags, episode starts) are append-only memory-mapped files in ``DIR``
@@ -44,6 +53,25 @@ from ..spec import ActionSpec, ObsSpec
 MUTABLE = ("episode_end", "priority")  # written in place after the step (kept in memory, saved in checkpoints)
 
 
+def _to_device(array: np.ndarray, device: torch.device) -> torch.Tensor:
+    """A host array on ``device``, the host not waiting for the copy (CUDA: through pinned
+    memory, which the caching host allocator keeps until the copy is done); on the CPU the
+    array itself, shared."""
+    tensor = torch.from_numpy(np.ascontiguousarray(array))
+    if device.type == "cpu":
+        return tensor
+    if device.type == "cuda":
+        tensor = tensor.pin_memory()
+    return tensor.to(device, non_blocking=True)
+
+
+def _last_writes(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct values of ``idx`` and, for each, the position of its last occurrence
+    (which write of a repeated index lands: the last, as numpy's assignment keeps it)."""
+    distinct, first_from_end = np.unique(idx[::-1], return_index=True)
+    return distinct, len(idx) - 1 - first_from_end
+
+
 @dataclass
 class PriorityConfig:
     """Prioritized world-model replay (SPEC 5). ``enabled: false`` is the ablation."""
@@ -68,6 +96,10 @@ class ReplayBuffer:
         self.num_episodes = 0
         self._open_episode = False
         self.generator = torch.Generator().manual_seed(seed)
+        self.defer_priorities: bool | None = None
+        """Defer priority writes until they are read: None (default) when the losses are on
+        a CUDA device; True also elsewhere (tests of that path on the CPU); False never."""
+        self._pending = None  # a deferred priority write: (indices, host losses, copy done event, device losses)
         # steps the storage files held before this buffer grew them (a resume needs its size of them)
         self._rows_found = self._open_storage() if self.storage is not None else 0
         self._alloc(max(capacity, self._rows_found, 1))
@@ -152,13 +184,15 @@ class ReplayBuffer:
                 if not isinstance(new[k], np.memmap):  # a mapped file keeps its steps
                     new[k][: self.size] = v[: self.size]
             versions[: self.size] = self._token_version[: self.size]
-            if self._tokens is not None:
-                tokens = np.zeros((capacity, self._tokens.shape[1]), np.int16)
-                tokens[: self.size] = self._tokens[: self.size]
+            old = self._token_cache
+            if old is not None:  # grown where it lives (on the device: no trip through the host)
+                tokens = old.new_zeros((capacity, old.shape[1]))
+                tokens[: self.size] = old[: self.size]
         self.data = new
         self.capacity = capacity
-        # Image-token cache (not checkpointed: it is rebuilt as frames are sampled).
-        self._token_version, self._tokens = versions, tokens
+        # Image-token cache (not checkpointed: it is rebuilt as frames are sampled): the tokens
+        # on the encoder's device, their tokenizer versions on the host (compared with host indices).
+        self._token_version, self._token_cache = versions, tokens
 
     def add(self, obs: dict[str, np.ndarray], action, reward: float, terminated: bool, truncated: bool) -> int:
         """Store one step: the observation, the action taken in it, and what followed."""
@@ -211,6 +245,7 @@ class ReplayBuffer:
         out["terminated"] = torch.from_numpy(d["terminated"][idx] & mask.astype(bool))
         out["mask"] = torch.from_numpy(mask.astype(np.float32))
         out["frame_indices"] = torch.from_numpy(idx)
+        out["host"] = {"frame_indices": idx}  # numpy: stays on the host when the batch moves to a device
         return out
 
     # ---------------------------------------------------------------- samplers
@@ -232,6 +267,7 @@ class ReplayBuffer:
         """Segment starts: ``alpha * n`` from softmax(priorities) without replacement,
         the rest uniform, shuffled (SPEC 5); uniform when prioritization is off."""
         self._require(n)
+        self.flush_priorities()
         generator = generator or self.generator
         prioritized = self.priority.enabled if prioritized is None else prioritized
         n_prio = min(int(round(self.priority.alpha * n)), self.size) if prioritized else 0
@@ -248,6 +284,7 @@ class ReplayBuffer:
         starts = self.sample_starts(n, prioritized, generator)
         batch = self.segments(starts, length)
         batch["indices"] = torch.from_numpy(starts)
+        batch["host"]["indices"] = starts
         return batch
 
     def segments(self, starts: np.ndarray, length: int, ends: np.ndarray | None = None) -> dict[str, torch.Tensor]:
@@ -275,32 +312,83 @@ class ReplayBuffer:
         mask = idx >= start
         return self._gather(np.maximum(idx, start), mask)
 
-    def cached_tokens(self, idx: np.ndarray, version: int, encode) -> torch.Tensor:
-        """Image tokens of the stored frames ``idx`` (any shape) under tokenizer
+    def cached_tokens(self, idx: np.ndarray, version: int, encode, vocab: int | None = None) -> torch.Tensor:
+        """Image tokens of the stored frames ``idx`` (host indices, any shape) under tokenizer
         ``version``: frames encoded under another version (or never) are encoded now
         with ``encode(frames uint8 (N, H, W, 3)) -> tokens (N, n)`` and cached, so a
-        frame is encoded at most once per tokenizer version. Returns int64 (*idx.shape, n)."""
-        flat = np.asarray(idx).reshape(-1)
+        frame is encoded at most once per tokenizer version. The cache lives on the device
+        ``encode`` returns tokens on, as int16 (int32 for a ``vocab`` of more than 2**15
+        codes); the tokens come back int64 (*idx.shape, n) on that device, never passing
+        through the host."""
+        flat = np.asarray(idx, np.int64).reshape(-1)
         unique = np.unique(flat)
         stale = unique[self._token_version[unique] != version]
         if stale.size:
             tokens = encode(torch.from_numpy(np.asarray(self.data["obs/image"][stale])))
-            if self._tokens is None or self._tokens.shape[1] != tokens.shape[1]:
-                self._tokens = np.zeros((self.capacity, tokens.shape[1]), np.int16)
+            dtype = torch.int16 if vocab is None or vocab <= 2**15 else torch.int32
+            cache = self._token_cache
+            if (cache is None or cache.shape[1] != tokens.shape[1] or cache.device != tokens.device
+                    or cache.dtype != dtype):
+                self._token_cache = cache = torch.zeros((self.capacity, tokens.shape[1]), dtype=dtype,
+                                                        device=tokens.device)
                 self._token_version[:] = -1
-            self._tokens[stale] = tokens.cpu().numpy()
+            cache[_to_device(stale, cache.device)] = tokens.to(dtype)
             self._token_version[stale] = version
-        return torch.from_numpy(self._tokens[flat].astype(np.int64)).view(*np.shape(idx), -1)
+        cache = self._token_cache
+        return cache[_to_device(flat, cache.device)].long().view(*np.shape(idx), -1)
+
+    @property
+    def _tokens(self) -> np.ndarray | None:
+        """The token cache as a host array (a copy: for inspection and tests, never in training)."""
+        return None if self._token_cache is None else self._token_cache.cpu().numpy()
 
     def write_priorities(self, indices: torch.Tensor | np.ndarray, losses: torch.Tensor | np.ndarray) -> None:
-        """Segment ``indices[i]``'s priority becomes ``losses[i]`` (SPEC 5: its last world-model loss)."""
+        """Segment ``indices[i]``'s priority becomes ``losses[i]`` (SPEC 5: its last world-model loss).
+        Pass host indices (the batch's ``host["indices"]``): a device tensor is read back.
+        Losses on a CUDA device are deferred (``defer_priorities``): copied to pinned host
+        memory without waiting, written by :meth:`flush_priorities` when priorities are next read."""
         idx = np.asarray(indices.cpu() if torch.is_tensor(indices) else indices, np.int64)
+        if torch.is_tensor(losses) and (losses.device.type == "cuda" if self.defer_priorities is None
+                                        else self.defer_priorities):
+            self.flush_priorities()
+            values = losses.detach().float()
+            cuda = values.device.type == "cuda"
+            host = torch.empty(values.shape, dtype=torch.float32, pin_memory=cuda)
+            host.copy_(values, non_blocking=cuda)
+            done = None
+            if cuda:  # the copy is queued behind the step; flush_priorities waits for this event only
+                done = torch.cuda.Event()
+                done.record(torch.cuda.current_stream(values.device))
+            self._pending = (idx, host, done, values)
+            return
         val = np.asarray(losses.detach().float().cpu() if torch.is_tensor(losses) else losses, np.float32)
         self.data["priority"][idx] = val
 
+    def flush_priorities(self) -> None:
+        """Write a deferred priority update (waiting for its copy from the device, if not done)."""
+        if self._pending is None:
+            return
+        idx, host, done, _ = self._pending
+        self._pending = None
+        if done is not None:
+            done.synchronize()
+        distinct, last = _last_writes(idx)
+        self.data["priority"][distinct] = host.numpy()[last]
+
     def priority_stats(self) -> dict[str, torch.Tensor]:
-        """The stored steps' priorities: ``mean`` (float64, as numpy computes it)."""
-        return {"mean": torch.as_tensor(self.data["priority"][: self.size].mean())}
+        """The stored steps' priorities: ``mean`` (float32, as numpy computes it). With a
+        deferred write pending, the mean it will give, computed on the losses' device
+        (float64 sums) so that nothing waits for it."""
+        prio = self.data["priority"][: self.size]
+        if self._pending is None:
+            return {"mean": torch.as_tensor(prio.mean())}
+        idx, _, _, values = self._pending
+        distinct, last = _last_writes(idx)
+        kept = np.ones(self.size, bool)
+        kept[distinct] = False
+        rest = float(prio[kept].sum(dtype=np.float64))  # the priorities the write leaves alone
+        total = values[_to_device(last, values.device)].double().sum() + rest
+        return {"mean": (total / self.size).float()}
 
     # ------------------------------------------------------------- checkpoints
     def commit(self) -> int:
@@ -336,6 +424,7 @@ class ReplayBuffer:
     def state_dict(self) -> dict:
         """In memory: every field. On disk: the committed size and the in-place fields
         (the steps themselves are in the storage files, flushed here)."""
+        self.flush_priorities()
         self.commit()
         on_disk = self.storage is not None
         return {
@@ -376,6 +465,7 @@ class ReplayBuffer:
                     raise ValueError(f"field {k!r} has shape {tuple(v.shape)}")
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"replay buffer state does not match this environment's spaces: {e}") from e
+        self._pending = None  # a deferred write of the priorities being replaced
         self.size = 0
         self._alloc(max(size, 1, self._rows_found))
         for k, v in data.items():

@@ -19,7 +19,21 @@ class TokenizerModule(PhaseModule):
         self.net = net
         self.optim = optim
         # Tokenizer updates so far: the version of the replay buffer's cached image tokens.
+        # The buffer is what checkpoints keep; ``host_version`` is the same count as a Python
+        # int, which the agent reads every step (reading the buffer on a GPU waits for it).
         self.register_buffer("version", torch.zeros((), dtype=torch.long))
+        self.host_version = 0
+
+    def bump_version(self) -> None:
+        """One more tokenizer update: every cached image token is stale. The one way to
+        change the version (it keeps the buffer and ``host_version`` equal)."""
+        self.version += 1
+        self.host_version += 1
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        """A checkpoint holds the buffer only (older ones too): ``host_version`` follows it."""
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self.host_version = int(self.version)
 
     def compute_loss(self, batch: dict) -> StepOutput:
         return self.net.loss(batch["obs"])

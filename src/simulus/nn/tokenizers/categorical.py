@@ -17,6 +17,16 @@ import torch
 from .base import ModalityTokenizer
 
 
+def _checked_here(x: torch.Tensor) -> bool:
+    """Whether ``encode`` checks the values of ``x``: on the CPU only, where the check is
+    cheap. On an accelerator reading its result would stop the host every step; there the
+    values were already checked on the host: ``CanonicalObservation`` (envs/spaces.py)
+    checks every integer value of a gymnasium env against its vocabulary, and the Craftax
+    maker builds its ids by argmax / clip inside their ranges. The replay holds only
+    those observations."""
+    return x.device.type == "cpu"
+
+
 class CategoricalTokenizer(ModalityTokenizer):
     kind = "categorical"
 
@@ -34,9 +44,10 @@ class CategoricalTokenizer(ModalityTokenizer):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         x = x.long()
-        limits = self.offsets.new_tensor(self.vocab)
-        if torch.any(x < 0) or torch.any(x >= limits):
-            raise ValueError(f"categorical observation outside its vocabularies {self.vocab}")
+        if _checked_here(x):  # (new_tensor on a GPU would be a blocking upload too)
+            limits = self.offsets.new_tensor(self.vocab)
+            if torch.any(x < 0) or torch.any(x >= limits):
+                raise ValueError(f"categorical observation outside its vocabularies {self.vocab}")
         return x + self.offsets
 
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
@@ -55,7 +66,7 @@ class GridTokenizer(ModalityTokenizer):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         x = x.long()
-        if torch.any(x < 0) or torch.any(x >= self.limits):
+        if _checked_here(x) and (torch.any(x < 0) or torch.any(x >= self.limits)):
             raise ValueError(f"grid observation outside its channel vocabularies {self.vocab_sizes}")
         return x.flatten(-3, -2)  # (..., m, n, C) -> (..., m * n, C)
 

@@ -486,7 +486,10 @@ class ImageTokenizer(ModalityTokenizer):
         else:
             perceptual_loss = recon_loss.new_zeros(())
         with torch.no_grad():
-            counts = torch.bincount(out.tokens.flatten(), minlength=cfg.codebook_size).float()
+            # per-code counts: bincount's output size depends on the data (a host sync on a GPU),
+            # this sum into a fixed-size table does not; integer adds, so the counts are exact
+            tokens = out.tokens.flatten()
+            counts = tokens.new_zeros(cfg.codebook_size).index_add_(0, tokens, torch.ones_like(tokens)).float()
             if cfg.restart_unused_codes > 0 and self.training:
                 # what restart_unused_codes needs after the optimiser step
                 candidates = z.detach().permute(0, 2, 3, 1).reshape(-1, z.shape[1])
