@@ -427,9 +427,9 @@ def test_image_observations_need_a_gl_backend():
 
 def test_frame_renderer_gives_dm_control_s_frames_byte_for_byte():
     """The pixel env's observation is what ``physics.render(64, 64, camera_id=0)`` (DreamerV3's
-    DMC-vision observation) gives for the same state, over random-action steps from a reset, after
-    a reset, and after an env state restored as a checkpoint resumes it. One process renders with
-    one shadow-map size only: llvmpipe contexts of other sizes change each other's frames."""
+    DMC-vision observation) gives for the same state: after a reset, over random-action steps, and
+    after an env state restored as a checkpoint resumes it. One process renders with one
+    shadow-map size only: llvmpipe contexts of other sizes change each other's frames."""
     _skip_without_egl()
     result = _run_python(
         """
@@ -485,3 +485,37 @@ def test_pixel_env_spec_round_trip_keeps_the_image_arguments():
     env = make_dmc_env("cartpole-balance", seed=0, proprio=True, image=False, shadow_size=512, camera_id=1)
     clone = gym.make(env.spec)
     assert (clone.image, clone.proprio, clone.shadow_size, clone.camera_id) == (False, True, 512, 1)
+
+
+def test_a_smaller_shadow_map_changes_few_pixels(tmp_path):
+    """``shadow_size=1024`` (half the cartpole model's 2048) against dm_control's frames of the same
+    states, each in its own process (contexts of two shadow sizes in one process change each
+    other's frames): at most a few shadow-edge pixels a frame differ."""
+    _skip_without_egl()
+    code = """
+        import os
+        import sys
+
+        import numpy as np
+        from simulus.envs.dmc import make_dmc_env
+
+        mode, path = sys.argv[1], sys.argv[2]
+        env = make_dmc_env("cartpole-balance", seed=3, image=mode == "small", proprio=mode != "small",
+                           shadow_size=1024 if mode == "small" else None)
+        physics = env.unwrapped.dm_env.physics
+        rng = np.random.default_rng(0)
+        obs, _ = env.reset(seed=4)
+        frames = []
+        for _ in range(12):
+            obs, _, _, _, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+            frames.append(obs["image"] if mode == "small" else physics.render(64, 64, camera_id=0))
+        np.save(path, np.stack(frames))
+        print("OK")
+        os._exit(0)
+        """
+    for mode in ("dm_control", "small"):
+        result = _run_python(code.replace("sys.argv[1], sys.argv[2]", f"{mode!r}, {str(tmp_path / mode)!r}"), "egl")
+        _assert_ok(result)
+    reference, small = (np.load(tmp_path / f"{mode}.npy").astype(np.int16) for mode in ("dm_control", "small"))
+    differing = (np.abs(small - reference).max(-1) > 0).sum((1, 2))  # pixels a frame
+    assert differing.max() <= 8 and differing.mean() <= 2, differing

@@ -9,7 +9,16 @@ trainer:
 data:
   env:
     id: cartpole-balance
-    kwargs: {image: true, proprio: false, render_height: 64, render_width: 64, action_repeat: 2}
+    kwargs:
+      image: true            # 64x64 RGB frames of camera 0 (DreamerV3's camera for cartpole)
+      proprio: false         # the proprioceptive state is not observed
+      render_height: 64
+      render_width: 64
+      action_repeat: 2
+      # a 1024x1024 shadow map, half the model's 2048: half a frame's cost under software GL, and
+      # frames within a few shadow-edge pixels of dm_control's physics.render (0.2-0.3 a frame
+      # on average; null renders the model's own, byte for byte; benchmarks/render_fps.py)
+      shadow_size: 1024
 model:
   schedule:
     collection_epochs: 125   # 125 x 400 agent steps = 50K agent steps = 100K env steps
