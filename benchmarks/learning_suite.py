@@ -84,7 +84,7 @@ TASKS = {t.name: t for t in (
     Task("minigrid_empty_6x6", "2D categorical grid + categorical, discrete actions", 0.85, 20_000, 20),
     Task("cartpole_pixels", "images: VQ-VAE, image tokens, WM and controller on them", 200.0, 50_000, 60),
     Task("dmc_cartpole_balance_pixels", "MuJoCo renders only, continuous actions: DreamerV3's DMC-vision protocol",
-         700.0, 100_000, 180, steps_per_agent_step=2,
+         700.0, 100_000, 150, steps_per_agent_step=2,
          baseline=Baseline("DreamerV3", "dmc_vision/dreamerv3_curves.json", "cartpole-balance"),
          marks=(591.0, 945.0),  # DreamerV3's 10-seed means at 50K and 100K env steps
          mujoco_gl="egl"),
