@@ -11,7 +11,10 @@ Each task is one config, ``configs/suite/<task>.yaml`` (all extend
 ``results.json`` gives the final evaluation (100 episodes at the eval temperature).
 A run whose ``results.json`` already exists is not trained again unless
 ``--force`` (it is then moved aside, never overwritten); so seeds and tasks may
-run in separate invocations, and ``--collect`` only gathers.
+run in separate invocations, and ``--collect`` only gathers. A run that was stopped
+before its result (a session ended, a SIGTERM) resumes from its last checkpoint
+(``--ckpt_path last``, exact resume) when the suite is run again: its ``wall_s`` adds
+up the invocations, and its row counts them (``resumed``).
 
 Prints a table, writes one PNG with every task's curves (all seeds found under
 ``--root``), and prints as its LAST line one JSON list of ``{task, seed,
@@ -143,6 +146,12 @@ def train(task: Task, seed: int, root: Path, passthrough: list[str], threads: in
         print(f"{task.name} seed {seed}: moved the previous run to {aside}", flush=True)
     cmd = [sys.executable, "-m", "simulus.cli", "fit", "--config", str(task.config), "--seed_everything", str(seed),
            "--trainer.default_root_dir", str(out), "--trainer.enable_progress_bar", "false", *passthrough]
+    before = float((out / "wall_s.txt").read_text()) if (out / "wall_s.txt").exists() else 0.0
+    if any((out / "checkpoints").glob("*.ckpt")):  # stopped before its result: continue it, exactly
+        cmd += ["--ckpt_path", "last"]
+        with open(out / "resumes.txt", "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} after {before:.1f} s\n")
+        print(f"{task.name} seed {seed}: resuming from its last checkpoint", flush=True)
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "MUJOCO_GL": mujoco_gl(task, os.environ.get("MUJOCO_GL")),
            "SDL_VIDEODRIVER": os.environ.get("SDL_VIDEODRIVER", "dummy")}
     if threads:
@@ -151,8 +160,8 @@ def train(task: Task, seed: int, root: Path, passthrough: list[str], threads: in
     t0 = time.time()
     with open(out / "fit.log", "a") as log:
         proc = subprocess.run(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
-    wall = time.time() - t0
-    (out / "wall_s.txt").write_text(f"{wall:.1f}\n")
+    wall = before + time.time() - t0
+    (out / "wall_s.txt").write_text(f"{wall:.1f}\n")  # so far: a stopped run resumes and adds to it
     if proc.returncode:
         tail = (out / "fit.log").read_text()[-3000:]
         raise SystemExit(f"{task.name} seed {seed}: simulus fit failed with exit code {proc.returncode}; "
@@ -173,6 +182,7 @@ def row_of(task: Task, seed: int, root: Path) -> dict | None:
            "final_mean_return": round(final, 3), "goal": task.goal, "met": final >= task.goal,
            "wall_s": float(wall.read_text()) if wall.exists() else round(float(result.get("wall_time_s", 0.0)), 1),
            "curve": [[int(e["env_steps"]) * scale, round(float(e["mean_return"]), 3)] for e in result["eval_curve"]],
+           "resumed": len((out / "resumes.txt").read_text().splitlines()) if (out / "resumes.txt").exists() else 0,
            # for the figure only (not printed): where each evaluation and the final one fall in epochs
            "_eval_epochs": [int(e.get("epoch", 0)) for e in result["eval_curve"]],
            "_max_epochs": (result.get("config") or {}).get("trainer", {}).get("max_epochs")}

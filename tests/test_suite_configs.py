@@ -226,3 +226,35 @@ def test_learning_suite_reports_where_each_seed_first_reaches_the_marks(tmp_path
     assert "DreamerV3 (3 seeds) first reaches 591 at [100000, 100000, 100000]" in out.stdout
     assert "DreamerV3 (3 seeds) first reaches 945 at [None, None, None]" in out.stdout
     assert (tmp_path / "c.png").is_file()
+
+
+def test_learning_suite_resumes_a_stopped_run_and_adds_up_its_wall_time(tmp_path, monkeypatch):
+    """A run with a checkpoint and no result (its session ended) continues with --ckpt_path last;
+    its wall time adds the earlier invocation's, and its row says it was resumed."""
+    suite = _learning_suite()
+    task = suite.TASKS["cartpole"]
+    run = tmp_path / "cartpole" / "seed_0"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "epoch=3-step=80.ckpt").write_bytes(b"")
+    (run / "wall_s.txt").write_text("100.0\n")
+    seen = []
+
+    def fake_fit(cmd, **kwargs):
+        seen.append(cmd)
+        curve = [{"epoch": 10, "env_steps": 4000, "mean_return": 450.0}]
+        (run / "results.json").write_text(json.dumps({"env_steps": 20_000, "final_mean_return": 480.0,
+                                                      "eval_curve": curve, "wall_time_s": 5.0}))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(suite.subprocess, "run", fake_fit)
+    wall = suite.train(task, 0, tmp_path, [], None, False)
+    assert seen[0][-2:] == ["--ckpt_path", "last"]
+    assert 100.0 <= wall < 110.0 and float((run / "wall_s.txt").read_text()) == pytest.approx(wall, abs=0.1)
+    row = suite.row_of(task, 0, tmp_path)
+    assert row["resumed"] == 1 and row["final_mean_return"] == 480.0
+    # a run with its result is not trained again; a fresh one gets no --ckpt_path
+    assert suite.train(task, 0, tmp_path, [], None, False) is None
+    fresh = tmp_path / "cartpole" / "seed_1"
+    run = fresh
+    suite.train(task, 1, tmp_path, [], None, False)
+    assert "--ckpt_path" not in seen[-1]
