@@ -1244,7 +1244,7 @@ def _slurm_parameters(settings: dict, sweep_dir: Path) -> dict[str, Any]:
     if settings.get("mem_gb") is not None:
         mem = float(settings["mem_gb"])
         params["mem"] = f"{int(mem)}GB" if mem == int(mem) else f"{int(mem * 1024)}MB"
-    params["setup"] = [*BATCH_SIGNAL_FORWARDING, *settings.get("setup", [])]
+    params["setup"] = [*BATCH_SIGNAL_FORWARDING, *(settings.get("setup") or [])]
     if settings.get("additional"):
         params["additional_parameters"] = dict(settings["additional"])
     return params
