@@ -144,23 +144,25 @@ def test_logger_x_axis_staging_and_hp_metric(tmp_path):
 
 
 def test_collection_time_lands_in_collect_evaluation_and_checkpoint_in_their_own(tmp_path):
-    """A training env that sleeps 20 ms a step: each epoch's 40 collected steps (0.8 s of
-    sleep, plus policy inference and replay writes) must show in ``time/collect_s``, not in
-    another phase or in ``time/other_s``; the periodic evaluation's env steps in
-    ``time/eval_s``; the epoch checkpoint in ``time/checkpoint_s``."""
+    """A training env that sleeps 0.1 s a step: each epoch's 10 collected steps (1 s of sleep,
+    plus policy inference and replay writes, a few ms) must show in ``time/collect_s``, within
+    10%, not in another phase or in ``time/other_s``; the periodic evaluation's env steps in
+    ``time/eval_s``; the epoch checkpoint in ``time/checkpoint_s``. The sleep dominates the
+    step so that the check holds on a loaded machine too."""
     from helpers import slow_env
 
-    delay = 0.02
+    delay, steps = 0.1, 10
     env_id = slow_env.register(delay)
-    fit_into(tmp_path, "--data.env.id", env_id)
+    fit_into(tmp_path, "--data.env.id", env_id, "--model.schedule.env_steps_per_epoch", str(steps),
+             "--trainer.callbacks.max_episode_steps", "5")
     scalars = _scalars(tmp_path)
-    slept = 40 * delay  # the epoch's env steps; a reset costs one more delay when an episode ends
-    for (_, collect), (_, epoch), (_, wm), (_, ctrl), (_, other) in zip(
-            scalars["time/collect_s"], scalars["time/epoch_s"], scalars["time/world_model_s"],
-            scalars["time/controller_s"], scalars["time/other_s"]):
-        assert slept <= collect <= 1.1 * slept + 5 * delay, (collect, slept)  # within 10%, plus resets
+    slept = steps * delay  # the epoch's env steps; a reset costs one more delay when an episode ends
+    for (_, collect), (_, wm), (_, ctrl), (_, other) in zip(
+            scalars["time/collect_s"], scalars["time/world_model_s"], scalars["time/controller_s"],
+            scalars["time/other_s"]):
+        assert slept <= collect <= 1.1 * slept + 2 * delay, (collect, slept)  # within 10%, plus resets
         assert wm < slept and ctrl < slept and other < slept, (wm, ctrl, other)
-    # the periodic evaluation (2 episodes a 50-step cap) steps the slow env too: at least its resets
+    # the periodic evaluation (2 episodes of at most 5 steps) steps the slow env too: at least its resets
     assert all(v >= 2 * delay for _, v in scalars["time/eval_s"])
     assert all(v > 0 for _, v in scalars["time/checkpoint_s"])
     for (_, epoch), *parts in zip(scalars["time/epoch_s"], *(scalars[f"time/{k}_s"] for k in
