@@ -18,7 +18,7 @@ up the invocations, and its row counts them (``resumed``).
 
 Prints a table, writes one PNG with every task's curves (all seeds found under
 ``--root``), and prints as its LAST line one JSON list of ``{task, seed,
-env_steps, final_mean_return, goal, met, wall_s, curve}``, with ``curve`` as
+env_steps, final_mean_return, goal, met, wall_s, curve, resumed}``, with ``curve`` as
 ``[[env_steps, mean_eval_return], ...]``. ``env_steps`` count environment steps
 as the task's field does: DMC counts physics-control steps (2 per agent step with
 action repeat 2).

@@ -494,5 +494,6 @@ def test_learning_suite_places_evals_after_collection_by_epoch_and_prints_the_sp
                           "cartpole_pixels", "--seeds", "0", "--root", str(tmp_path), "--png", str(tmp_path / "c.png")],
                          capture_output=True, text=True, check=True)
     rows = json.loads(out.stdout.strip().splitlines()[-1])
-    assert set(rows[0]) == {"task", "seed", "env_steps", "final_mean_return", "goal", "met", "wall_s", "curve"}
+    assert set(rows[0]) == {"task", "seed", "env_steps", "final_mean_return", "goal", "met", "wall_s", "curve",
+                            "resumed"}
     assert rows[0]["met"] and (tmp_path / "c.png").is_file()
