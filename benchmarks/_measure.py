@@ -449,6 +449,16 @@ def optimizers_of(agent) -> dict:
     return dict(zip(agent.active_phases, agent.configure_optimizers()))
 
 
+def timed_train_step(agent, dm, phase: str, batch_size: int, optimizers: dict, bf16: bool = False,
+                     batch: dict | None = None) -> float:
+    """Seconds of one :func:`train_step` of ``phase`` on the agent's device: on ``batch``, or on a
+    batch of ``batch_size`` drawn (:func:`draw`) before the clock starts."""
+    batch = batch if batch is not None else draw(dm, phase, batch_size, agent.device)  # outside the clock
+    t0 = clock(agent.device)
+    train_step(agent, phase, batch, optimizers, bf16)
+    return clock(agent.device) - t0
+
+
 def train_step(agent, phase: str, batch: dict, optimizers: dict, bf16: bool = False):
     """One training step of ``phase`` on ``batch``: ``SimulusAgent.training_step`` without
     Lightning (the cached image tokens, the loss and its gradients, micro-batched as in

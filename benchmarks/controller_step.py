@@ -53,7 +53,7 @@ import torch
 from _measure import (PRECISIONS, add_config_arguments, add_device_argument, add_precision_argument, autocast, build_config,
                       clock, device_facts, draw, fill_replay, instrument, machine_fraction, memory_fields, min_collect,
                       optimizers_of, peak_memory_gb, peaks, percent, profile_top10, reset_peak_memory, resolve_device,
-                      rounded, train_step)
+                      rounded, timed_train_step)
 
 from simulus.modules.controller import ControllerModule, ImaginationConfig
 from simulus.modules.optim import OptimConfig, make_optimizer
@@ -169,10 +169,7 @@ def config_main(args, extra: list[str]) -> None:
     print(f"matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
 
     def one(bf16: bool, data: dict | None = None) -> float:
-        data = data if data is not None else draw(dm, "controller", batch, device)  # outside the clock
-        t0 = clock(device)
-        train_step(agent, "controller", data, optimizers, bf16)
-        return clock(device) - t0
+        return timed_train_step(agent, dm, "controller", batch, optimizers, bf16, data)
 
     results = time_precisions(args, device, one, parts, shares)
     data = draw(dm, "controller", batch, device)

@@ -35,18 +35,8 @@ import argparse
 import json
 
 import torch
-from _measure import (add_device_argument, build_config, clock, device_facts, draw, fill_replay, optimizers_of,
-                      resolve_device, train_step)
-
-
-def phase_step(agent, dm, phase: str, batch_size: int, optimizers: dict, bf16: bool = False) -> float:
-    """Seconds of one training step of ``phase``: the agent's training_step without Lightning
-    (the phase table's batch, loss, optimiser step and after-step hook), the batch drawn
-    (and moved to the agent's device) before the clock starts."""
-    batch = draw(dm, phase, batch_size, agent.device)
-    t0 = clock(agent.device)
-    train_step(agent, phase, batch, optimizers, bf16)
-    return clock(agent.device) - t0
+from _measure import (add_device_argument, build_config, device_facts, fill_replay, optimizers_of, resolve_device,
+                      timed_train_step)
 
 
 def main() -> None:
@@ -82,8 +72,8 @@ def main() -> None:
     for phase in agent.active_phases:
         cfg = getattr(sched, phase)
         batch = max(1, round(cfg.batch_size * args.batch_fraction))
-        phase_step(agent, dm, phase, batch, optimizers, bf16)  # warm-up
-        times = [phase_step(agent, dm, phase, batch, optimizers, bf16) for _ in range(args.steps)]
+        timed_train_step(agent, dm, phase, batch, optimizers, bf16)  # warm-up
+        times = [timed_train_step(agent, dm, phase, batch, optimizers, bf16) for _ in range(args.steps)]
         per_step[phase] = sum(times) / len(times) * cfg.batch_size / batch
         steps_per_run[phase] = sum(cfg.steps for n in range(1, max_epochs + 1) if cfg.runs_in(n))  # start_after, stop_after
         print(f"  {phase:12s} {per_step[phase]:8.2f} s/step (batch {cfg.batch_size}, timed at {batch}), "

@@ -49,7 +49,7 @@ import torch
 from _measure import (PRECISIONS, add_config_arguments, add_device_argument, add_precision_argument, autocast, build_config,
                       clock, device_facts, draw, fill_replay, instrument, machine_fraction, memory_fields, min_collect,
                       optimizers_of, peak_memory_gb, peaks, percent, profile_top10, reset_peak_memory, resolve_device,
-                      train_step)
+                      timed_train_step)
 
 from simulus.nn.perceptual import LPIPS
 from simulus.nn.tokenizers.image import ImageTokenizer, ImageTokenizerConfig
@@ -127,10 +127,7 @@ def config_main(args, extra: list[str]) -> None:
     print(f"  matmul peak: {peak['fp32']:.0f} GFLOP/s fp32, {peak['bf16']:.0f} GFLOP/s bf16")
 
     def one(bf16: bool, data: dict | None = None) -> float:
-        data = data if data is not None else draw(dm, "tokenizer", batch, device)  # outside the clock
-        t0 = clock(device)
-        train_step(agent, "tokenizer", data, optimizers, bf16)
-        return clock(device) - t0
+        return timed_train_step(agent, dm, "tokenizer", batch, optimizers, bf16, data)
 
     result: dict[str, object] = {}
     memory = {}
